@@ -1,0 +1,178 @@
+"""Classic signal controllers and the loop that runs one over an engine.
+
+A controller picks, for each signal at a decision point, the index of a green phase (into the
+engine's green phases of that signal). Decision points follow the paper: a signal decides at
+time 0 and then when its green time is over; a change inserts yellow and all-red first, so after a
+switch the next decision comes ``yellow + all_red + green`` seconds later, after a keep ``green``
+seconds later (agents act at phase switches).
+
+* ``RandomController``: a uniformly random green phase (seeded).
+* ``FixedTimeController``: the green phases in order, ``green`` seconds each.
+* ``MaxPressureController``: the green phase with the largest pressure (sum over its movements of
+  incoming minus outgoing vehicles per lane, see :mod:`c2t_env.layout`); the current phase wins
+  ties.
+"""
+
+from __future__ import annotations
+
+from collections.abc import Callable
+from typing import Protocol
+
+import numpy as np
+
+from c2t_env.engine import Engine
+from c2t_env.errors import ConfigError
+from c2t_env.layout import SignalLayout
+
+
+class Controller(Protocol):
+    """What :func:`run_controller` needs from a controller."""
+
+    name: str
+
+    def reset(self, engine: Engine) -> None:
+        """Prepare for a new episode on ``engine``."""
+
+    def act(self, engine: Engine, due: np.ndarray) -> np.ndarray:
+        """Green-phase index per signal (only entries where ``due`` is True are used)."""
+
+
+class RandomController:
+    """A uniformly random green phase at every decision.
+
+    Args:
+        seed: Seed of the controller's own generator (independent of the engine's).
+    """
+
+    name = "random"
+
+    def __init__(self, seed: int = 0) -> None:
+        self.seed = int(seed)
+        self._rng = np.random.default_rng(self.seed)
+
+    def reset(self, engine: Engine) -> None:
+        self._rng = np.random.default_rng(self.seed)
+
+    def act(self, engine: Engine, due: np.ndarray) -> np.ndarray:
+        draws = self._rng.random(engine.n_signals)
+        return (draws * engine.n_green_phases).astype(np.int64)
+
+
+class FixedTimeController:
+    """Each green phase in turn (FixedTime): every decision moves to the next phase."""
+
+    name = "fixedtime"
+
+    def reset(self, engine: Engine) -> None:
+        self._started = False
+
+    def act(self, engine: Engine, due: np.ndarray) -> np.ndarray:
+        if not self._started:
+            self._started = True
+            return np.zeros(engine.n_signals, dtype=np.int64)
+        return (engine.target_phases.astype(np.int64) + 1) % engine.n_green_phases
+
+
+class MaxPressureController:
+    """The green phase with the largest pressure; ties keep the current phase (MaxPressure)."""
+
+    name = "maxpressure"
+
+    def reset(self, engine: Engine) -> None:
+        self._layout = SignalLayout.build(engine.network, engine.signal_intersections)
+        offsets = engine.signal_green_offsets
+        phases = engine.signal_green_phases
+        net = engine.network
+        # road links of every green phase, flattened, with the phase's row
+        rows: list[int] = []
+        links: list[int] = []
+        for g, p in enumerate(phases.tolist()):
+            rl = net.phase_roadlinks[
+                net.phase_roadlink_offsets[p] : net.phase_roadlink_offsets[p + 1]
+            ]
+            rows.extend([g] * len(rl))
+            links.extend(rl.tolist())
+        self._rows = np.asarray(rows, dtype=np.int64)
+        self._links = np.asarray(links, dtype=np.int64)
+        self._n_green = len(phases)
+        self._offsets = offsets
+
+    def phase_pressures(self, engine: Engine) -> np.ndarray:
+        """Pressure of every green phase of every signal, flattened like the engine's list."""
+        pressure = self._layout.movement_pressure(engine.lane_vehicle_counts())
+        return np.bincount(self._rows, weights=pressure[self._links], minlength=self._n_green)
+
+    def act(self, engine: Engine, due: np.ndarray) -> np.ndarray:
+        flat = self.phase_pressures(engine)
+        current = engine.target_phases
+        out = np.empty(engine.n_signals, dtype=np.int64)
+        for s in range(engine.n_signals):
+            seg = flat[self._offsets[s] : self._offsets[s + 1]]
+            best = float(seg.max())
+            out[s] = current[s] if seg[current[s]] >= best else int(np.argmax(seg))
+        return out
+
+
+CONTROLLERS: dict[str, Callable[..., Controller]] = {
+    "random": RandomController,
+    "fixedtime": FixedTimeController,
+    "maxpressure": MaxPressureController,
+}
+
+
+def make_controller(name: str, **kwargs) -> Controller:
+    """A controller by name (``random``, ``fixedtime``, ``maxpressure``)."""
+    try:
+        factory = CONTROLLERS[name.lower()]
+    except KeyError:
+        valid = ", ".join(CONTROLLERS)
+        raise ConfigError(f"unknown controller {name!r}; valid: {valid}") from None
+    return factory(**kwargs)
+
+
+def run_controller(
+    engine: Engine,
+    controller: Controller,
+    seconds: float,
+    *,
+    on_decision: Callable[[Engine], None] | None = None,
+    progress: Callable[[float], None] | None = None,
+) -> None:
+    """Run ``controller`` on ``engine`` for ``seconds`` from its current time.
+
+    The engine is stepped in one kernel call from one decision point to the next.
+
+    Args:
+        engine: The engine (reset it first for a new episode).
+        controller: The controller.
+        seconds: Simulated seconds to run.
+        on_decision: Called after every decision point (for sampling metrics).
+        progress: Called with the simulated seconds advanced since the last call.
+    """
+    if not seconds >= 0:
+        raise ConfigError(f"seconds must be >= 0, got {seconds}")
+    timing = engine.timing
+    dt = engine.dt
+    n_steps_total = round(seconds / dt)
+    end_step = engine.steps + n_steps_total
+    green_steps = round(timing.green / dt)
+    change_steps = round(timing.change_time / dt)
+    controller.reset(engine)
+    next_decision = np.full(engine.n_signals, engine.steps, dtype=np.int64)
+    while engine.steps < end_step:
+        now = engine.steps
+        due = next_decision <= now
+        if due.any():
+            wanted = np.asarray(controller.act(engine, due), dtype=np.int64)
+            request = np.where(due, wanted, -1)
+            switched = engine.set_phases(request)
+            next_decision[due] = now + green_steps
+            if now > 0:  # at time 0 a request takes effect at once (no change interval)
+                next_decision[due & switched] += change_steps
+            if on_decision is not None:
+                on_decision(engine)
+        target = min(int(next_decision.min()), end_step) if engine.n_signals else end_step
+        n = max(target - now, 1)
+        engine.run_steps(n)
+        if progress is not None:
+            progress(n * dt)

@@ -1,0 +1,917 @@
+"""numba kernels of the microscopic simulator: state arrays in, state arrays out.
+
+One call of :func:`simulate` advances the whole network by ``n_steps`` steps of ``Static.dt``
+seconds. Each step follows CityFlow's order (``REFERENCE.md`` section 1):
+
+1. emission: vehicles whose emission step has come join their first lane's entry buffer;
+2. entry: the head of each entry buffer enters its lane when the lane's tail is farther than
+   the tail's length plus the entering vehicle's ``minGap``;
+3. merge order: vehicles on the lane links into each lane are ordered by distance to that lane;
+4. decision: every running vehicle's next speed from the state at the start of the step
+   (synchronous update): CityFlow's safe-speed car following, then the junction rules;
+5. movement: trapezoid position update, transfers between drivables, trip completion;
+6. signals: yellow and all-red timers advance.
+
+Simplification (documented in the README): crossing conflicts inside a junction are not yielded.
+With the datasets' protected left turns and permissive right turns, movements only *merge* inside
+a junction; merges are ordered by distance to the common end lane (ties: straight, then left, then
+right), so vehicles from different lane links into one lane follow each other and never overlap.
+
+Implementation note: every phase function copies the arrays it uses out of the ``Static`` and
+``Dynamic`` named tuples into locals before its loops. Touching a tuple of many arrays inside a
+loop makes numba reference-count every member on each iteration, which was measured at ~60x
+slower on this kernel. Helpers called per vehicle take scalars only.
+"""
+
+from __future__ import annotations
+
+import math
+
+import numpy as np
+from numba import njit
+
+from c2t_env.core.state import (
+    C_CLAMPS,
+    C_DILEMMA,
+    C_EMITTED,
+    C_FINISHED,
+    C_HARSH,
+    C_NEXT_EMIT,
+    C_RED_RUNS,
+    C_RUNNING,
+    C_STEP,
+    C_TTC_SAMPLES,
+    C_VEHICLE_STEPS,
+    C_WAITING,
+    FINISHED,
+    GREEN,
+    I_DELAY,
+    I_DILEMMA,
+    I_HARSH,
+    I_RED_RUNS,
+    I_SPEED_SUM,
+    I_STEPS,
+    I_THROUGHPUT,
+    I_VEHICLE_STEPS,
+    MODE_ALL_RED,
+    MODE_GREEN,
+    MODE_YELLOW,
+    RED,
+    RUNNING,
+    T_DISTANCE,
+    T_SPEED_SQ_SUM,
+    T_SPEED_SUM,
+    T_TRAVEL_TIME_FINISHED,
+    WAITING,
+    YELLOW,
+)
+from c2t_env.scenarios.network import (
+    V_HEADWAY,
+    V_LENGTH,
+    V_MAX_NEG_ACC,
+    V_MAX_POS_ACC,
+    V_MAX_SPEED,
+    V_MIN_GAP,
+    V_USUAL_NEG_ACC,
+    V_USUAL_POS_ACC,
+)
+
+EPS = 1e-8  # CityFlow's epsilon in the stop-before rule
+FLAG_MOVED = 1  # veh_flags bit: the vehicle has moved once (a later stop counts as a stop)
+FLAG_HARSH = 2  # veh_flags bit: the vehicle braked harshly in the previous step
+MAX_PATH_LOOKAHEAD = 64  # drivables a leader search may cross (the distance limit ends it first)
+
+_jit = njit(cache=True, error_model="numpy", nogil=True)
+_inline = njit(cache=True, error_model="numpy", nogil=True, inline="always")
+
+
+# ----------------------------------------------------------------------------- scalar helpers
+@_inline
+def no_collision_speed(v_lead, dec_lead, v_follow, dec_follow, gap, dt, target_gap):
+    """Largest next speed that keeps ``target_gap`` if both brake at the given decelerations.
+
+    CityFlow's rule: the follower moves ``(v + v') dt / 2`` this step and then brakes from ``v'``
+    at ``dec_follow``; the leader brakes from ``v_lead`` at ``dec_lead``.
+    """
+    c = v_follow * dt / 2.0 + target_gap - 0.5 * v_lead * v_lead / dec_lead - gap
+    a = 0.5 / dec_follow
+    b = 0.5 * dt
+    if b * b < 4.0 * a * c:
+        return -100.0
+    v1 = 0.5 / a * (math.sqrt(b * b - 4.0 * a * c) - b)
+    v2 = 2.0 * v_lead - dec_lead * dt + 2.0 * (gap - target_gap) / dt
+    return min(v1, v2)
+
+
+@_inline
+def car_follow_speed(
+    speed, max_neg, usual_neg, min_gap, headway, lead_speed, lead_max_neg, lead_usual_neg, gap, dt
+):
+    """CityFlow's car-following speed behind a leader ``gap`` metres ahead."""
+    vn = no_collision_speed(lead_speed, lead_max_neg, speed, max_neg, gap, dt, 0.0)
+    vn = min(vn, no_collision_speed(lead_speed, lead_usual_neg, speed, usual_neg, gap, dt, min_gap))
+    assumed_decel = speed - lead_speed if speed > lead_speed else 0.0
+    headway_speed = (gap + (lead_speed + assumed_decel / 2.0) * dt - speed * dt / 2.0) / (
+        headway + dt / 2.0
+    )
+    return min(vn, headway_speed)
+
+
+@_inline
+def stop_before_speed(speed, usual_pos, usual_neg, max_neg, distance, dt):
+    """CityFlow's speed for stopping before a line ``distance`` metres ahead."""
+    if speed <= 0.0:
+        return 0.0
+    nxt = speed + usual_pos * dt
+    brake_after_accel = (speed + nxt) * dt / 2.0 + nxt * nxt / usual_neg / 2.0
+    if brake_after_accel < distance:
+        return nxt
+    take = 2.0 * distance / (speed + EPS) / dt
+    if take >= 1.0:
+        return speed - speed / int(take)
+    if take <= 0.0:
+        return -speed / dt - max_neg  # below any floor: stop as hard as allowed
+    return speed - speed / take
+
+
+@_inline
+def merge_key_before(rem_a, prio_a, link_a, rem_b, prio_b, link_b):
+    """True if a vehicle ``rem_a`` metres before a merge goes before one ``rem_b`` metres before."""
+    if rem_a != rem_b:
+        return rem_a < rem_b
+    if prio_a != prio_b:
+        return prio_a < prio_b
+    return link_a < link_b
+
+
+# ----------------------------------------------------------------------------- signals
+@_jit
+def set_signal_lights(st, dy, s):
+    """Recompute the lights of signal ``s``'s road links from its phase, target and mode."""
+    light = dy.roadlink_light
+    sig_rl = st.signal_roadlinks
+    ph_off = st.phase_roadlink_offsets
+    ph_rl = st.phase_roadlinks
+    first = st.signal_green_offsets[s]
+    cur_phase = st.signal_green_phases[first + dy.signal_phase[s]]
+    tgt_phase = st.signal_green_phases[first + dy.signal_target[s]]
+    lo = st.signal_roadlink_offsets[s]
+    hi = st.signal_roadlink_offsets[s + 1]
+    mode = dy.signal_mode[s]
+    for j in range(lo, hi):
+        light[sig_rl[j]] = 0
+    # bit 0: available in the current phase; bit 1: available in the target phase
+    for j in range(ph_off[cur_phase], ph_off[cur_phase + 1]):
+        light[ph_rl[j]] |= 1
+    for j in range(ph_off[tgt_phase], ph_off[tgt_phase + 1]):
+        light[ph_rl[j]] |= 2
+    for j in range(lo, hi):
+        rl = sig_rl[j]
+        bits = light[rl]
+        if mode == MODE_GREEN:
+            light[rl] = GREEN if bits & 1 else RED
+        elif bits == 3:
+            light[rl] = GREEN  # green in both phases: stays green through the change
+        elif bits == 1 and mode == MODE_YELLOW:
+            light[rl] = YELLOW
+        else:
+            light[rl] = RED
+
+
+@_jit
+def request_phases(st, dy, requested, switched):
+    """Apply phase requests (``requested[s]`` = green-phase index, or -1 for none).
+
+    A request for another phase starts yellow, then all-red, then the new phase. A request at
+    time 0 takes effect at once. A request during a change redirects the change. ``switched[s]``
+    is set to 1 where a change started or was redirected.
+    """
+    at_start = dy.counters[C_STEP] == 0
+    yellow_steps = st.yield_steps_yellow
+    all_red_steps = st.yield_steps_all_red
+    phase = dy.signal_phase
+    target = dy.signal_target
+    mode = dy.signal_mode
+    timer = dy.signal_timer
+    elapsed = dy.signal_elapsed
+    for s in range(requested.shape[0]):
+        switched[s] = 0
+        k = requested[s]
+        if k < 0:
+            continue
+        if mode[s] == MODE_GREEN and k == phase[s]:
+            continue
+        if mode[s] != MODE_GREEN:
+            if k != target[s]:
+                target[s] = k
+                switched[s] = 1
+                set_signal_lights(st, dy, s)
+            continue
+        switched[s] = 1
+        target[s] = k
+        if at_start or (yellow_steps == 0 and all_red_steps == 0):
+            phase[s] = k
+            elapsed[s] = 0.0
+        elif yellow_steps > 0:
+            mode[s] = MODE_YELLOW
+            timer[s] = yellow_steps
+        else:
+            mode[s] = MODE_ALL_RED
+            timer[s] = all_red_steps
+        set_signal_lights(st, dy, s)
+
+
+@_jit
+def tick_signals(st, dy):
+    """Advance every signal's clock by one step; end yellow and all-red when due."""
+    dt = st.dt
+    all_red_steps = st.yield_steps_all_red
+    phase = dy.signal_phase
+    target = dy.signal_target
+    mode = dy.signal_mode
+    timer = dy.signal_timer
+    elapsed = dy.signal_elapsed
+    interval = dy.signal_interval
+    for s in range(phase.shape[0]):
+        elapsed[s] += dt
+        interval[s, I_STEPS] += 1.0
+        m = mode[s]
+        if m == MODE_GREEN:
+            continue
+        timer[s] -= 1
+        if timer[s] > 0:
+            continue
+        if m == MODE_YELLOW and all_red_steps > 0:
+            mode[s] = MODE_ALL_RED
+            timer[s] = all_red_steps
+        else:
+            mode[s] = MODE_GREEN
+            phase[s] = target[s]
+            elapsed[s] = 0.0
+        set_signal_lights(st, dy, s)
+
+
+# ----------------------------------------------------------------------------- step phases
+@_jit
+def emit_vehicles(st, dy, step, now):
+    """Vehicles whose emission step has come join their first lane's entry buffer."""
+    emit_step = st.veh_emit_step
+    first_lane = st.veh_first_lane
+    state = dy.veh_state
+    enter_time = dy.veh_enter_time
+    wait_next = dy.veh_wait_next
+    wait_head = dy.wait_head
+    wait_tail = dy.wait_tail
+    wait_count = dy.wait_count
+    counters = dy.counters
+    n_vehicles = emit_step.shape[0]
+    i = counters[C_NEXT_EMIT]
+    while i < n_vehicles and emit_step[i] <= step:
+        lane = first_lane[i]
+        state[i] = WAITING
+        enter_time[i] = now
+        wait_next[i] = -1
+        if wait_count[lane] == 0:
+            wait_head[lane] = i
+        else:
+            wait_next[wait_tail[lane]] = i
+        wait_tail[lane] = i
+        wait_count[lane] += 1
+        counters[C_EMITTED] += 1
+        counters[C_WAITING] += 1
+        i += 1
+    counters[C_NEXT_EMIT] = i
+
+
+@_jit
+def enter_vehicles(st, dy):
+    """The head of each entry buffer enters its lane if the lane's tail has moved far enough."""
+    params = st.veh_params
+    ring = dy.ring
+    ring_offset = st.ring_offset
+    ring_capacity = st.ring_capacity
+    ring_head = dy.ring_head
+    ring_count = dy.ring_count
+    wait_head = dy.wait_head
+    wait_count = dy.wait_count
+    wait_next = dy.veh_wait_next
+    state = dy.veh_state
+    drivable = dy.veh_drivable
+    route_pos = dy.veh_route_pos
+    dis = dy.veh_dis
+    speed = dy.veh_speed
+    acc = dy.veh_acc
+    counters = dy.counters
+    for lane in range(st.n_lanes):
+        if wait_count[lane] == 0:
+            continue
+        v = wait_head[lane]
+        n = ring_count[lane]
+        cap = ring_capacity[lane]
+        if n > 0:
+            tail = ring[ring_offset[lane] + (ring_head[lane] + n - 1) % cap]
+            if dis[tail] <= params[tail, V_LENGTH] + params[v, V_MIN_GAP]:
+                continue
+        if n >= cap:
+            continue
+        wait_head[lane] = wait_next[v]
+        wait_count[lane] -= 1
+        ring[ring_offset[lane] + (ring_head[lane] + n) % cap] = v
+        ring_count[lane] = n + 1
+        state[v] = RUNNING
+        drivable[v] = lane
+        route_pos[v] = 0
+        dis[v] = 0.0
+        speed[v] = 0.0
+        acc[v] = 0.0
+        counters[C_WAITING] -= 1
+        counters[C_RUNNING] += 1
+
+
+@_jit
+def order_merges(st, dy):
+    """Order the vehicles on all lane links into each lane by distance to that lane.
+
+    Writes ``veh_merge_prev`` (the vehicle just ahead in the merge, -1 for the first) and
+    ``lane_merge_last`` (the last vehicle of each lane's merge, -1 if none).
+    """
+    n_lanes = st.n_lanes
+    length = st.drv_length
+    in_off = st.lane_in_offsets
+    in_links = st.lane_in_links
+    prio = st.link_priority
+    ring = dy.ring
+    ring_offset = st.ring_offset
+    ring_capacity = st.ring_capacity
+    ring_head = dy.ring_head
+    ring_count = dy.ring_count
+    dis = dy.veh_dis
+    merge_prev = dy.veh_merge_prev
+    merge_last = dy.lane_merge_last
+    pos = np.zeros(16, dtype=np.int64)
+    for lane in range(n_lanes):
+        lo = in_off[lane]
+        hi = in_off[lane + 1]
+        total = 0
+        for j in range(lo, hi):
+            total += ring_count[n_lanes + in_links[j]]
+        if total == 0:
+            merge_last[lane] = -1
+            continue
+        k_links = hi - lo
+        if k_links > 16:
+            k_links = 16  # more than 16 links into one lane: later ones are not merged
+        for j in range(k_links):
+            pos[j] = 0
+        prev = -1
+        for _ in range(total):
+            best_j = -1
+            best_v = -1
+            best_rem = 0.0
+            for j in range(k_links):
+                link = in_links[lo + j]
+                d = n_lanes + link
+                if pos[j] >= ring_count[d]:
+                    continue
+                v = ring[ring_offset[d] + (ring_head[d] + pos[j]) % ring_capacity[d]]
+                rem = length[d] - dis[v]
+                if best_j < 0 or merge_key_before(
+                    rem,
+                    prio[link],
+                    link,
+                    best_rem,
+                    prio[in_links[lo + best_j]],
+                    in_links[lo + best_j],
+                ):
+                    best_j = j
+                    best_v = v
+                    best_rem = rem
+            if best_j < 0:
+                break
+            pos[best_j] += 1
+            merge_prev[best_v] = prev
+            prev = best_v
+        merge_last[lane] = prev
+
+
+@_jit
+def decide_speeds(st, dy):
+    """Next speed of every running vehicle, from the state at the start of the step."""
+    dt = st.dt
+    n_lanes = st.n_lanes
+    max_lanes = st.max_lanes
+    turn_speed = st.turn_speed
+    length = st.drv_length
+    drv_max_speed = st.drv_max_speed
+    owner_of = st.drv_owner
+    ring = dy.ring
+    ring_offset = st.ring_offset
+    ring_capacity = st.ring_capacity
+    ring_head = dy.ring_head
+    ring_count = dy.ring_count
+    lane_index = st.lane_index
+    out_off = st.lane_out_offsets
+    out_links = st.lane_out_links
+    link_end = st.link_end_lane
+    link_rl = st.link_roadlink
+    link_turn = st.link_is_turn
+    route_offsets = st.route_offsets
+    route_link_offsets = st.route_link_offsets
+    route_link_table = st.route_link_table
+    veh_route = st.veh_route
+    params = st.veh_params
+    dis = dy.veh_dis
+    speed_of = dy.veh_speed
+    route_pos_of = dy.veh_route_pos
+    next_speed = dy.veh_next_speed
+    merge_prev = dy.veh_merge_prev
+    merge_last = dy.lane_merge_last
+    light = dy.roadlink_light
+    ttc_hist = dy.ttc_hist
+    sig_ttc = dy.signal_ttc_hist
+    sig_iv = dy.signal_interval
+    counters = dy.counters
+    n_bins = ttc_hist.shape[0] - 1
+    inv_bin = 1.0 / st.ttc_bin_width
+
+    for d in range(length.shape[0]):
+        n = ring_count[d]
+        if n == 0:
+            continue
+        d_len = length[d]
+        owner = owner_of[d]
+        is_link = d >= n_lanes
+        base = ring_offset[d]
+        cap = ring_capacity[d]
+        head = ring_head[d]
+        for k in range(n):
+            v = ring[base + (head + k) % cap]
+            speed = speed_of[v]
+            vmax = params[v, V_MAX_SPEED]
+            vn = min(vmax, speed + params[v, V_MAX_POS_ACC] * dt, drv_max_speed[d])
+
+            # ---- leader and gap
+            leader = -1
+            gap = 0.0
+            if is_link:
+                # the merge order covers this link's own queue and the sibling links
+                u = merge_prev[v]
+                if u >= 0:
+                    u_d = dy.veh_drivable[u]
+                    leader = u
+                    gap = (d_len - dis[v]) - (length[u_d] - dis[u]) - params[u, V_LENGTH]
+            elif k > 0:
+                leader = ring[base + (head + k - 1) % cap]
+                gap = dis[leader] - params[leader, V_LENGTH] - dis[v]
+            if leader < 0 and k == 0:
+                # search ahead along the path, as CityFlow does for a drivable's front vehicle
+                horizon = vmax * vmax / params[v, V_USUAL_NEG_ACC] / 2.0 + vmax * dt * 2.0
+                cur = d
+                rpos = route_pos_of[v]
+                dist = d_len - dis[v]
+                for _ in range(MAX_PATH_LOOKAHEAD):
+                    # next drivable on the path
+                    if cur < n_lanes:
+                        r = veh_route[v]
+                        if rpos >= route_offsets[r + 1] - route_offsets[r] - 1:
+                            break
+                        nl = route_link_table[
+                            route_link_offsets[r] + rpos * max_lanes + lane_index[cur]
+                        ]
+                        if nl < 0:
+                            break
+                        nxt = n_lanes + nl
+                        npos = rpos
+                    else:
+                        nxt = link_end[cur - n_lanes]
+                        npos = rpos + 1
+                    if nxt >= n_lanes:
+                        # every lane link leaving this lane: they overlap at their start
+                        for j in range(out_off[cur], out_off[cur + 1]):
+                            dj = n_lanes + out_links[j]
+                            cj = ring_count[dj]
+                            if cj > 0:
+                                u = ring[
+                                    ring_offset[dj] + (ring_head[dj] + cj - 1) % ring_capacity[dj]
+                                ]
+                                g = dist + dis[u] - params[u, V_LENGTH]
+                                if leader < 0 or g < gap:
+                                    leader = u
+                                    gap = g
+                        # the last vehicle merging into the same end lane from another lane
+                        rem_me = dist + length[nxt]
+                        u = merge_last[link_end[nxt - n_lanes]]
+                        while u >= 0:
+                            u_d = dy.veh_drivable[u]
+                            rem_u = length[u_d] - dis[u]
+                            if rem_u < rem_me:
+                                g = rem_me - rem_u - params[u, V_LENGTH]
+                                if leader < 0 or g < gap:
+                                    leader = u
+                                    gap = g
+                                break
+                            u = merge_prev[u]
+                        if leader >= 0:
+                            break
+                    else:
+                        cj = ring_count[nxt]
+                        if cj > 0:
+                            u = ring[
+                                ring_offset[nxt] + (ring_head[nxt] + cj - 1) % ring_capacity[nxt]
+                            ]
+                            leader = u
+                            gap = dist + dis[u] - params[u, V_LENGTH]
+                            break
+                    dist += length[nxt]
+                    if dist > horizon:
+                        break
+                    cur = nxt
+                    rpos = npos
+
+            # ---- car following and rear-end TTC
+            if leader >= 0:
+                lead_speed = speed_of[leader]
+                vn = min(
+                    vn,
+                    car_follow_speed(
+                        speed,
+                        params[v, V_MAX_NEG_ACC],
+                        params[v, V_USUAL_NEG_ACC],
+                        params[v, V_MIN_GAP],
+                        params[v, V_HEADWAY],
+                        lead_speed,
+                        params[leader, V_MAX_NEG_ACC],
+                        params[leader, V_USUAL_NEG_ACC],
+                        gap,
+                        dt,
+                    ),
+                )
+                if speed > lead_speed:
+                    scaled = max(gap, 0.0) / (speed - lead_speed) * inv_bin
+                    b = int(scaled) if scaled < n_bins else n_bins
+                    ttc_hist[b] += 1
+                    counters[C_TTC_SAMPLES] += 1
+                    if owner >= 0:
+                        sig_ttc[owner, b] += 1
+
+            # ---- junction ahead: red/yellow, full end lane, turn speed
+            if not is_link:
+                r = veh_route[v]
+                rpos = route_pos_of[v]
+                if rpos < route_offsets[r + 1] - route_offsets[r] - 1:
+                    link = route_link_table[
+                        route_link_offsets[r] + rpos * max_lanes + lane_index[d]
+                    ]
+                    distance = d_len - dis[v]
+                    approach = vmax * vmax / params[v, V_USUAL_NEG_ACC] / 2.0 + vmax * dt * 2.0
+                    if link >= 0 and distance <= approach:
+                        lt = light[link_rl[link]]
+                        blocked = lt != GREEN
+                        if not blocked:
+                            e = link_end[link]
+                            ce = ring_count[e]
+                            if ce > 0:
+                                t = ring[
+                                    ring_offset[e] + (ring_head[e] + ce - 1) % ring_capacity[e]
+                                ]
+                                can_enter = (
+                                    dis[t] > params[t, V_LENGTH] + params[v, V_LENGTH]
+                                    or speed_of[t] >= 2.0
+                                )
+                                blocked = not can_enter
+                        stopping = False
+                        if blocked:
+                            if speed * speed / (2.0 * params[v, V_MAX_NEG_ACC]) > distance:
+                                if lt != GREEN:  # cannot stop any more: it goes on
+                                    counters[C_DILEMMA] += 1
+                                    if owner >= 0:
+                                        sig_iv[owner, I_DILEMMA] += 1.0
+                            else:
+                                stopping = True
+                                vn = min(
+                                    vn,
+                                    stop_before_speed(
+                                        speed,
+                                        params[v, V_USUAL_POS_ACC],
+                                        params[v, V_USUAL_NEG_ACC],
+                                        params[v, V_MAX_NEG_ACC],
+                                        distance,
+                                        dt,
+                                    ),
+                                )
+                        if not stopping and link_turn[link]:
+                            vn = min(vn, turn_speed)
+
+            next_speed[v] = max(vn, speed - params[v, V_MAX_NEG_ACC] * dt)
+
+
+@_jit
+def move_vehicles(st, dy, now):
+    """Trapezoid position update, per-vehicle statistics and transfers between drivables."""
+    dt = st.dt
+    n_lanes = st.n_lanes
+    max_lanes = st.max_lanes
+    harsh_brake = st.harsh_brake
+    stop_speed = st.stop_speed
+    length = st.drv_length
+    drv_max_speed = st.drv_max_speed
+    owner_of = st.drv_owner
+    incoming_of = st.drv_incoming
+    ring = dy.ring
+    ring_offset = st.ring_offset
+    ring_capacity = st.ring_capacity
+    ring_head = dy.ring_head
+    ring_count = dy.ring_count
+    lane_index = st.lane_index
+    link_end = st.link_end_lane
+    link_rl = st.link_roadlink
+    rl_signal = st.roadlink_signal
+    route_offsets = st.route_offsets
+    route_link_offsets = st.route_link_offsets
+    route_link_table = st.route_link_table
+    veh_route = st.veh_route
+    params = st.veh_params
+    state = dy.veh_state
+    drivable = dy.veh_drivable
+    route_pos_of = dy.veh_route_pos
+    dis = dy.veh_dis
+    speed_of = dy.veh_speed
+    acc_of = dy.veh_acc
+    next_speed = dy.veh_next_speed
+    enter_time = dy.veh_enter_time
+    finish_time = dy.veh_finish_time
+    distance_of = dy.veh_distance
+    free_time = dy.veh_free_time
+    stops = dy.veh_stops
+    wait = dy.veh_wait
+    wait_total = dy.veh_wait_total
+    incoming_time = dy.veh_incoming_time
+    flags_of = dy.veh_flags
+    light = dy.roadlink_light
+    sig_iv = dy.signal_interval
+    counters = dy.counters
+    totals = dy.totals
+    move_vehicle = dy.move_vehicle
+    move_key = dy.move_key
+
+    n_moves = 0
+    for d in range(length.shape[0]):
+        n = ring_count[d]
+        if n == 0:
+            continue
+        d_len = length[d]
+        owner = owner_of[d]
+        incoming = incoming_of[d]
+        base = ring_offset[d]
+        cap = ring_capacity[d]
+        head = ring_head[d]
+        n_leave = 0
+        leader_stays = False
+        leader_dis = 0.0
+        leader_len = 0.0
+        leader_speed = 0.0
+        for k in range(n):
+            v = ring[base + (head + k) % cap]
+            speed = speed_of[v]
+            vn = next_speed[v]
+            if vn < 0.0:
+                delta = 0.5 * speed * speed / params[v, V_MAX_NEG_ACC]
+                vn = 0.0
+            else:
+                delta = (speed + vn) * dt / 2.0
+            new_dis = dis[v] + delta
+            if k > 0 and leader_stays and new_dis > leader_dis - leader_len:
+                # never drive into the leader on the same drivable
+                new_dis = max(leader_dis - leader_len, dis[v])
+                delta = new_dis - dis[v]
+                vn = min(vn, leader_speed)
+                counters[C_CLAMPS] += 1
+            # statistics of this vehicle-step
+            acc = (vn - speed) / dt
+            flags = flags_of[v]
+            if acc < harsh_brake:
+                if not flags & FLAG_HARSH:
+                    counters[C_HARSH] += 1
+                    if owner >= 0:
+                        sig_iv[owner, I_HARSH] += 1.0
+                flags |= FLAG_HARSH
+            else:
+                flags &= ~FLAG_HARSH
+            if vn < stop_speed:
+                if flags & FLAG_MOVED and speed >= stop_speed:
+                    stops[v] += 1
+                wait[v] += dt
+                wait_total[v] += dt
+            else:
+                flags |= FLAG_MOVED
+                wait[v] = 0.0
+            flags_of[v] = flags
+            v_free = min(params[v, V_MAX_SPEED], drv_max_speed[d])
+            distance_of[v] += delta
+            free_time[v] += delta / v_free
+            if incoming:
+                incoming_time[v] += dt
+            acc_of[v] = acc
+            speed_of[v] = vn
+            dis[v] = new_dis
+            totals[T_SPEED_SUM] += vn
+            totals[T_SPEED_SQ_SUM] += vn * vn
+            totals[T_DISTANCE] += delta
+            if owner >= 0:
+                sig_iv[owner, I_DELAY] += dt - delta / v_free
+                sig_iv[owner, I_VEHICLE_STEPS] += 1.0
+                sig_iv[owner, I_SPEED_SUM] += vn
+            leader_stays = new_dis <= d_len
+            leader_dis = new_dis
+            leader_len = params[v, V_LENGTH]
+            leader_speed = vn
+            if not leader_stays:
+                n_leave += 1
+                move_vehicle[n_moves] = v
+                n_moves += 1
+        if n_leave > 0:
+            ring_head[d] = (head + n_leave) % cap
+            ring_count[d] = n - n_leave
+    counters[C_VEHICLE_STEPS] += counters[C_RUNNING]
+
+    # follow each leaving vehicle along its path; finish it at the end of its route
+    n_keep = 0
+    for m in range(n_moves):
+        v = move_vehicle[m]
+        d = drivable[v]
+        x = dis[v]
+        rpos = route_pos_of[v]
+        finished = False
+        while x > length[d]:
+            if d < n_lanes:
+                r = veh_route[v]
+                nl = -1
+                if rpos < route_offsets[r + 1] - route_offsets[r] - 1:
+                    nl = route_link_table[route_link_offsets[r] + rpos * max_lanes + lane_index[d]]
+                if nl < 0:
+                    finished = True
+                    break
+                rl = link_rl[nl]
+                s = rl_signal[rl]
+                if s >= 0:
+                    sig_iv[s, I_THROUGHPUT] += 1.0
+                    if light[rl] == RED:
+                        sig_iv[s, I_RED_RUNS] += 1.0
+                        counters[C_RED_RUNS] += 1
+                nxt = n_lanes + nl
+            else:
+                nxt = link_end[d - n_lanes]
+                rpos += 1
+            x -= length[d]
+            d = nxt
+        if finished:
+            state[v] = FINISHED
+            finish_time[v] = now
+            counters[C_FINISHED] += 1
+            counters[C_RUNNING] -= 1
+            totals[T_TRAVEL_TIME_FINISHED] += now - enter_time[v]
+            continue
+        drivable[v] = d
+        dis[v] = x
+        route_pos_of[v] = rpos
+        move_vehicle[n_keep] = v
+        # arrivals on the same drivable are queued farthest first
+        move_key[n_keep] = d * 1.0e7 - x
+        n_keep += 1
+
+    if n_keep == 0:
+        return
+    order = np.argsort(move_key[:n_keep], kind="mergesort")
+    for i in range(n_keep):
+        v = move_vehicle[order[i]]
+        d = drivable[v]
+        n = ring_count[d]
+        cap = ring_capacity[d]
+        if n > 0:
+            tail = ring[ring_offset[d] + (ring_head[d] + n - 1) % cap]
+            limit = dis[tail] - params[tail, V_LENGTH]
+            if dis[v] > limit:
+                dis[v] = max(limit, 0.0)
+                speed_of[v] = min(speed_of[v], speed_of[tail])
+                counters[C_CLAMPS] += 1
+        if n >= cap:
+            raise RuntimeError("c2t core: a drivable's vehicle queue overflowed")
+        ring[ring_offset[d] + (ring_head[d] + n) % cap] = v
+        ring_count[d] = n + 1
+
+
+@_jit
+def simulate(st, dy, n_steps):
+    """Advance the network by ``n_steps`` steps of ``st.dt`` seconds, in place."""
+    counters = dy.counters
+    dt = st.dt
+    for _ in range(n_steps):
+        step = counters[C_STEP]
+        now = step * dt
+        emit_vehicles(st, dy, step, now)
+        enter_vehicles(st, dy)
+        order_merges(st, dy)
+        decide_speeds(st, dy)
+        move_vehicles(st, dy, now)
+        tick_signals(st, dy)
+        counters[C_STEP] = step + 1
+
+
+# ----------------------------------------------------------------------------- emission schedule
+@_jit
+def emission_steps(interval, start_time, end_time, dt, n_steps):
+    """CityFlow's flow emission rule, replayed for ``n_steps`` steps.
+
+    For each flow: a vehicle at ``startTime`` and then one every ``interval`` seconds while the
+    time is at most ``endTime`` (-1: forever), with CityFlow's floating-point time accumulation.
+
+    Args:
+        interval: float64[n_flows] (> 0).
+        start_time: float64[n_flows].
+        end_time: float64[n_flows], -1 for never ending.
+        dt: Step length (s).
+        n_steps: Number of steps to lay out.
+
+    Returns:
+        ``(flow int32[n], step int64[n])`` of all emissions, ordered by step then flow.
+    """
+    n_flows = interval.shape[0]
+    total = 0
+    for f in range(n_flows):
+        current = 0.0
+        acc = interval[f]
+        for _ in range(n_steps):
+            if end_time[f] != -1.0 and current > end_time[f]:
+                break
+            if current >= start_time[f]:
+                while acc >= interval[f]:
+                    total += 1
+                    acc -= interval[f]
+                acc += dt
+            current += dt
+    flows = np.empty(total, dtype=np.int32)
+    steps = np.empty(total, dtype=np.int64)
+    j = 0
+    for f in range(n_flows):
+        current = 0.0
+        acc = interval[f]
+        for s in range(n_steps):
+            if end_time[f] != -1.0 and current > end_time[f]:
+                break
+            if current >= start_time[f]:
+                while acc >= interval[f]:
+                    flows[j] = f
+                    steps[j] = s
+                    j += 1
+                    acc -= interval[f]
+                acc += dt
+            current += dt
+    order = np.argsort(steps * max(n_flows, 1) + flows, kind="mergesort")
+    return flows[order], steps[order]
+
+
+# ----------------------------------------------------------------------------- read-outs
+@_jit
+def lane_stopped_counts(st, dy, out):
+    """Vehicles slower than ``stop_speed`` on each lane, into ``out: int32[n_lanes]``."""
+    ring = dy.ring
+    ring_offset = st.ring_offset
+    ring_capacity = st.ring_capacity
+    ring_head = dy.ring_head
+    ring_count = dy.ring_count
+    speed = dy.veh_speed
+    stop_speed = st.stop_speed
+    for d in range(st.n_lanes):
+        c = 0
+        for k in range(ring_count[d]):
+            if speed[ring[ring_offset[d] + (ring_head[d] + k) % ring_capacity[d]]] < stop_speed:
+                c += 1
+        out[d] = c
+
+
+@_jit
+def lane_front_vehicles(st, dy, out):
+    """The vehicle nearest the end of each lane, or -1, into ``out: int32[n_lanes]``."""
+    ring = dy.ring
+    ring_offset = st.ring_offset
+    ring_head = dy.ring_head
+    ring_count = dy.ring_count
+    for d in range(st.n_lanes):
+        out[d] = ring[ring_offset[d] + ring_head[d]] if ring_count[d] > 0 else -1
+
+
+@_jit
+def gather_vehicles(st, dy, out_vehicle, out_drivable):
+    """All running vehicles, drivable by drivable, front first. Returns how many were written."""
+    ring = dy.ring
+    ring_offset = st.ring_offset
+    ring_capacity = st.ring_capacity
+    ring_head = dy.ring_head
+    ring_count = dy.ring_count
+    j = 0
+    for d in range(ring_count.shape[0]):
+        for k in range(ring_count[d]):
+            out_vehicle[j] = ring[ring_offset[d] + (ring_head[d] + k) % ring_capacity[d]]
+            out_drivable[j] = d
+            j += 1
+    return j

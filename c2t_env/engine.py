@@ -1,0 +1,685 @@
+"""The Python face of the simulator core: build state arrays, step k seconds, read statistics.
+
+``Engine`` validates options, lays a :class:`~c2t_env.scenarios.network.Scenario` out as the
+struct of arrays of :mod:`c2t_env.core.state`, draws all randomness (the only random choice is a
+vehicle's first lane when several lanes lead on, as in CityFlow) and calls the numba kernels of
+:mod:`c2t_env.core.kernels`. One :meth:`Engine.step` call of ``k`` seconds is one kernel call.
+
+Example:
+    >>> from c2t_env.engine import Engine
+    >>> from c2t_env.scenarios import get_scenario
+    >>> engine = Engine(get_scenario("grid_3x4"), seed=0)
+    >>> engine.step(30)          # 30 simulated seconds
+    >>> engine.average_travel_time()
+"""
+
+from __future__ import annotations
+
+import math
+from dataclasses import dataclass
+
+import numpy as np
+
+from c2t_env.core import kernels
+from c2t_env.core.state import (
+    C_EMITTED,
+    C_FINISHED,
+    C_RUNNING,
+    C_STEP,
+    C_WAITING,
+    GREEN,
+    MODE_GREEN,
+    N_COUNTERS,
+    N_INTERVAL,
+    N_TOTALS,
+    PENDING,
+    T_TRAVEL_TIME_FINISHED,
+    Dynamic,
+    Static,
+)
+from c2t_env.errors import ConfigError
+from c2t_env.scenarios.network import (
+    GO_STRAIGHT,
+    TURN_LEFT,
+    TURN_RIGHT,
+    V_LENGTH,
+    Network,
+    Scenario,
+)
+
+#: CityFlow's fixed turn speed (m/s) on turning lane links.
+TURN_SPEED = 8.333
+#: Harsh braking threshold (m/s^2), the paper's a < -3 m/s^2.
+HARSH_BRAKE = -3.0
+#: Speed below which a vehicle counts as stopped / waiting (m/s), as LLMLight and CityFlow.
+STOP_SPEED = 0.1
+#: TTC histogram: bin width (s) and number of bins; the last bin collects TTC >= 50 s.
+TTC_BIN_WIDTH = 0.05
+TTC_BINS = 1000
+
+
+@dataclass(frozen=True)
+class SignalTiming:
+    """Signal timing: green time per decision and the change interval between two phases.
+
+    Attributes:
+        green: Minimum green (s): what controllers run a phase for between two decisions.
+        yellow: Yellow time (s) on a phase change. During yellow a vehicle that can stop stops.
+        all_red: All-red time (s) after the yellow.
+    """
+
+    green: float = 30.0
+    yellow: float = 3.0
+    all_red: float = 2.0
+
+    def __post_init__(self) -> None:
+        if not self.green > 0:
+            raise ConfigError(f"signal timing: green must be > 0 s, got {self.green}")
+        for name in ("yellow", "all_red"):
+            value = getattr(self, name)
+            if not value >= 0:
+                raise ConfigError(f"signal timing: {name} must be >= 0 s, got {value}")
+
+    @property
+    def change_time(self) -> float:
+        """Seconds from a phase-change request to the new green (yellow + all-red)."""
+        return self.yellow + self.all_red
+
+
+#: Named timing presets: the paper's (30 s green, 3 s yellow, 2 s all-red) and LLMLight's
+#: (30 s decisions, 5 s yellow, no all-red).
+TIMING_PRESETS: dict[str, SignalTiming] = {
+    "paper": SignalTiming(30.0, 3.0, 2.0),
+    "llmlight": SignalTiming(30.0, 5.0, 0.0),
+}
+
+
+def timing_preset(name: str) -> SignalTiming:
+    """The :class:`SignalTiming` preset called ``name`` (``paper`` or ``llmlight``)."""
+    try:
+        return TIMING_PRESETS[name]
+    except KeyError:
+        valid = ", ".join(sorted(TIMING_PRESETS))
+        raise ConfigError(f"unknown signal timing preset {name!r}; valid: {valid}") from None
+
+
+def _green_phases(network: Network, inter: int, phase_set: str) -> list[int]:
+    """Local indices of the phases a controller may pick at intersection ``inter``."""
+    lo, hi = (
+        network.intersection_phase_offsets[inter],
+        network.intersection_phase_offsets[inter + 1],
+    )
+    n = hi - lo
+    sets = [
+        set(
+            network.phase_roadlinks[
+                network.phase_roadlink_offsets[p] : network.phase_roadlink_offsets[p + 1]
+            ].tolist()
+        )
+        for p in range(lo, hi)
+    ]
+    # The datasets' layout: phase 0 (right turns only) is a subset of every other phase; it is
+    # the yellow phase of LLMLight and Advanced-CoLight, never a controller's choice.
+    yellow_layout = n >= 5 and all(sets[0] <= s for s in sets[1:])
+    if phase_set == "auto":
+        return list(range(1, 5)) if yellow_layout else list(range(n))
+    if phase_set == "4":
+        if not yellow_layout:
+            raise ConfigError(
+                f"phase_set='4' needs the datasets' 9-phase layout, but intersection "
+                f"{network.intersection_ids[inter]} has {n} phases"
+            )
+        return list(range(1, 5))
+    if phase_set == "8":
+        if not (yellow_layout and n >= 9):
+            raise ConfigError(
+                f"phase_set='8' needs the datasets' 9-phase layout, but intersection "
+                f"{network.intersection_ids[inter]} has {n} phases"
+            )
+        return list(range(1, 9))
+    if phase_set == "all":
+        return list(range(n))
+    raise ConfigError(f"phase_set must be 'auto', '4', '8' or 'all', got {phase_set!r}")
+
+
+class Engine:
+    """A CityFlow-compatible microscopic simulator over one scenario.
+
+    Args:
+        scenario: The road network and demand.
+        dt: Step length in seconds (0.1 to 1.0; CityFlow's ``interval``).
+        seed: Seed of the only random choice (a vehicle's first lane where several lead on).
+        timing: Signal timing (yellow and all-red on a phase change; ``green`` is used by
+            controllers and the env).
+        phase_set: Which light phases controllers pick from: ``auto`` (phases 1-4 of the datasets'
+            9-phase layout, else all phases), ``4``, ``8`` (phases 1-8) or ``all``.
+        horizon: Seconds of demand to lay out in advance; stepping beyond extends it.
+        turn_speed: Speed cap (m/s) on turning lane links.
+        harsh_brake: Acceleration (m/s^2, negative) below which braking counts as harsh.
+
+    Raises:
+        ConfigError: For an invalid option.
+    """
+
+    def __init__(
+        self,
+        scenario: Scenario,
+        *,
+        dt: float = 1.0,
+        seed: int = 0,
+        timing: SignalTiming | None = None,
+        phase_set: str = "auto",
+        horizon: float = 3600.0,
+        turn_speed: float = TURN_SPEED,
+        harsh_brake: float = HARSH_BRAKE,
+    ) -> None:
+        if not isinstance(scenario, Scenario):
+            raise ConfigError(f"Engine needs a Scenario, got {type(scenario).__name__}")
+        if not (0.1 - 1e-12 <= dt <= 1.0 + 1e-12):
+            raise ConfigError(f"dt must be between 0.1 and 1.0 s, got {dt}")
+        if not horizon > 0:
+            raise ConfigError(f"horizon must be > 0 s, got {horizon}")
+        if not turn_speed > 0:
+            raise ConfigError(f"turn_speed must be > 0 m/s, got {turn_speed}")
+        if not harsh_brake < 0:
+            raise ConfigError(f"harsh_brake must be < 0 m/s^2, got {harsh_brake}")
+        self.scenario = scenario
+        self.network = scenario.network
+        self.flows = scenario.flows
+        self.dt = float(dt)
+        self.timing = timing or TIMING_PRESETS["paper"]
+        self.phase_set = phase_set
+        self.turn_speed = float(turn_speed)
+        self.harsh_brake = float(harsh_brake)
+        self._seed = int(seed)
+        for name, value in (("yellow", self.timing.yellow), ("all_red", self.timing.all_red)):
+            steps = value / self.dt
+            if abs(steps - round(steps)) > 1e-9:
+                raise ConfigError(f"signal timing {name}={value} s is not a multiple of dt={dt}")
+        self._build_layout()
+        self._horizon_steps = 0
+        self._extend_schedule(self._seconds_to_steps(horizon))
+        self.reset(seed)
+
+    # ------------------------------------------------------------------ construction
+    def _seconds_to_steps(self, seconds: float) -> int:
+        steps = seconds / self.dt
+        n = round(steps)
+        if abs(steps - n) > 1e-6:
+            raise ConfigError(f"{seconds} s is not a whole number of steps of dt={self.dt} s")
+        return int(n)
+
+    def _build_layout(self) -> None:
+        net = self.network
+        n_lanes = net.n_lanes
+        n_links = net.n_lanelinks
+        n_drv = n_lanes + n_links
+        # signals: non-virtual intersections with light phases
+        signals = net.signalized
+        self.signal_intersections = signals
+        self.signal_ids = tuple(net.intersection_ids[i] for i in signals)
+        inter_signal = np.full(net.n_intersections, -1, dtype=np.int32)
+        inter_signal[signals] = np.arange(len(signals), dtype=np.int32)
+        green_offsets = [0]
+        green_phases: list[int] = []
+        for i in signals:
+            local = _green_phases(net, int(i), self.phase_set)
+            green_phases.extend(int(net.intersection_phase_offsets[i]) + k for k in local)
+            green_offsets.append(len(green_phases))
+        self.signal_green_offsets = np.asarray(green_offsets, dtype=np.int32)
+        self.signal_green_phases = np.asarray(green_phases, dtype=np.int32)
+        self.n_green_phases = np.diff(self.signal_green_offsets).astype(np.int32)
+        rl_lo = net.intersection_roadlink_offsets[signals]
+        rl_hi = net.intersection_roadlink_offsets[signals + 1]
+        sig_rl_offsets = np.concatenate([[0], np.cumsum(rl_hi - rl_lo)]).astype(np.int32)
+        sig_rl = (
+            np.concatenate([np.arange(a, b) for a, b in zip(rl_lo, rl_hi, strict=True)])
+            if len(signals)
+            else np.zeros(0)
+        ).astype(np.int32)
+        roadlink_signal = inter_signal[net.roadlink_intersection].astype(np.int32)
+
+        # drivables
+        link_start = net.lanelink_start_lane
+        link_end = net.lanelink_end_lane
+        drv_length = np.concatenate([net.lane_length, net.lanelink_length]).astype(np.float64)
+        link_speed = np.minimum(net.lane_max_speed[link_start], net.lane_max_speed[link_end])
+        drv_max_speed = np.concatenate([net.lane_max_speed, link_speed]).astype(np.float64)
+        lane_end_inter = net.road_end[net.lane_road]
+        lane_owner = inter_signal[lane_end_inter]
+        link_owner = inter_signal[net.roadlink_intersection[net.lanelink_roadlink]]
+        drv_owner = np.concatenate([lane_owner, link_owner]).astype(np.int32)
+        drv_incoming = np.concatenate([lane_owner >= 0, np.zeros(n_links, bool)]).astype(np.int8)
+        min_len = float(self.flows.vehicle[:, V_LENGTH].min()) if self.flows.n_flows else 5.0
+        capacity = (np.ceil(drv_length / min_len) + 8).astype(np.int32)
+        ring_offset = np.concatenate([[0], np.cumsum(capacity)[:-1]]).astype(np.int32)
+        self._ring_size = int(capacity.sum())
+
+        # lane links into each lane (merges)
+        order = np.argsort(link_end, kind="stable")
+        lane_in_links = order.astype(np.int32)
+        lane_in_offsets = np.zeros(n_lanes + 1, dtype=np.int32)
+        np.add.at(lane_in_offsets, link_end + 1, 1)
+        lane_in_offsets = np.cumsum(lane_in_offsets).astype(np.int32)
+        link_type = net.roadlink_type[net.lanelink_roadlink]
+        priority = np.select(
+            [link_type == GO_STRAIGHT, link_type == TURN_LEFT, link_type == TURN_RIGHT], [0, 1, 2]
+        ).astype(np.int32)
+
+        self._drv = {
+            "drv_length": drv_length,
+            "drv_max_speed": drv_max_speed,
+            "drv_owner": drv_owner,
+            "drv_incoming": drv_incoming,
+            "ring_offset": ring_offset,
+            "ring_capacity": capacity,
+            "lane_index": net.lane_index.astype(np.int32),
+            "lane_out_offsets": net.lane_out_offsets.astype(np.int32),
+            "lane_out_links": net.lane_out_lanelinks.astype(np.int32),
+            "lane_in_offsets": lane_in_offsets,
+            "lane_in_links": lane_in_links,
+            "link_start_lane": link_start.astype(np.int32),
+            "link_end_lane": link_end.astype(np.int32),
+            "link_roadlink": net.lanelink_roadlink.astype(np.int32),
+            "link_is_turn": (link_type != GO_STRAIGHT),
+            "link_priority": priority,
+            "roadlink_signal": roadlink_signal,
+            "signal_green_offsets": self.signal_green_offsets,
+            "signal_green_phases": self.signal_green_phases,
+            "signal_roadlink_offsets": sig_rl_offsets,
+            "signal_roadlinks": sig_rl,
+            "phase_roadlink_offsets": net.phase_roadlink_offsets.astype(np.int32),
+            "phase_roadlinks": net.phase_roadlinks.astype(np.int32),
+        }
+        self._build_routes()
+
+        # per-signal geometry used by read-outs: incoming roads and their lanes
+        self.lane_owner = lane_owner.astype(np.int32)
+        self.n_drivables = n_drv
+
+    def _build_routes(self) -> None:
+        """Unique routes and CityFlow's lane choice at each junction of each route."""
+        net = self.network
+        flows = self.flows
+        max_lanes = int(np.diff(net.road_lane_offsets).max()) if net.n_roads else 1
+        # lane links from each lane grouped by end road
+        out_by_road: dict[int, dict[int, list[int]]] = {}
+        for lane in range(net.n_lanes):
+            links = net.lane_out_lanelinks[
+                net.lane_out_offsets[lane] : net.lane_out_offsets[lane + 1]
+            ]
+            groups: dict[int, list[int]] = {}
+            for link in links.tolist():
+                road = int(net.lane_road[net.lanelink_end_lane[link]])
+                groups.setdefault(road, []).append(link)
+            out_by_road[lane] = groups
+        route_ids: dict[tuple[int, ...], int] = {}
+        flow_route = np.empty(flows.n_flows, dtype=np.int32)
+        route_offsets = [0]
+        route_roads: list[int] = []
+        link_offsets: list[int] = []
+        link_table: list[int] = []
+        first_lanes: list[np.ndarray] = []
+        for f in range(flows.n_flows):
+            route = tuple(flows.route(f).tolist())
+            rid = route_ids.get(route)
+            if rid is None:
+                rid = len(route_ids)
+                route_ids[route] = rid
+                route_roads.extend(route)
+                route_offsets.append(len(route_roads))
+                link_offsets.append(len(link_table))
+                table, first = self._route_table(route, out_by_road, max_lanes)
+                link_table.extend(table)
+                first_lanes.append(first)
+            flow_route[f] = rid
+        self._max_lanes = max_lanes
+        self._flow_route = flow_route
+        self._route_first_lanes = first_lanes
+        self._routes = {
+            "route_offsets": np.asarray(route_offsets, dtype=np.int32),
+            "route_roads": np.asarray(route_roads, dtype=np.int32),
+            "route_link_offsets": np.asarray([*link_offsets, len(link_table)], dtype=np.int32),
+            "route_link_table": np.asarray(link_table if link_table else [-1], dtype=np.int32),
+        }
+
+    def _route_table(
+        self, route: tuple[int, ...], out_by_road: dict, max_lanes: int
+    ) -> tuple[list[int], np.ndarray]:
+        net = self.network
+        n = len(route)
+
+        def lanes_of(road: int) -> range:
+            return range(int(net.road_lane_offsets[road]), int(net.road_lane_offsets[road + 1]))
+
+        # feasible[i]: lanes of route[i] from which the rest of the route can be driven
+        feasible: list[set[int]] = [set() for _ in range(n)]
+        feasible[n - 1] = set(lanes_of(route[n - 1]))
+        table = [-1] * (max(n - 1, 0) * max_lanes)
+        for i in range(n - 2, -1, -1):
+            for lane in lanes_of(route[i]):
+                best, best_diff = -1, None
+                for link in out_by_road[lane].get(route[i + 1], []):
+                    end = int(net.lanelink_end_lane[link])
+                    if end not in feasible[i + 1]:
+                        continue
+                    diff = abs(int(net.lane_index[end]) - int(net.lane_index[lane]))
+                    if best_diff is None or diff < best_diff:
+                        best, best_diff = link, diff
+                if best >= 0:
+                    feasible[i].add(lane)
+                    table[i * max_lanes + int(net.lane_index[lane])] = best
+        first = np.asarray(sorted(feasible[0]) or list(lanes_of(route[0])), dtype=np.int32)
+        return table, first
+
+    def _extend_schedule(self, n_steps: int) -> None:
+        """Lay out emissions for the first ``n_steps`` steps (keeps earlier vehicles' order)."""
+        if n_steps <= self._horizon_steps:
+            return
+        flows = self.flows
+        veh_flow, veh_step = kernels.emission_steps(
+            flows.interval.astype(np.float64),
+            flows.start_time.astype(np.float64),
+            flows.end_time.astype(np.float64),
+            self.dt,
+            n_steps,
+        )
+        old = getattr(self, "_veh_flow", np.zeros(0, dtype=np.int32))
+        n_old = len(old)
+        if n_old and not np.array_equal(veh_flow[:n_old], old):
+            raise RuntimeError("emission schedule is not a prefix extension")  # pragma: no cover
+        first_lane = np.empty(len(veh_flow), dtype=np.int32)
+        if n_old:
+            first_lane[:n_old] = self._veh_first_lane
+        # one generator per chunk, keyed by the seed and the chunk's first vehicle: the choice of
+        # a vehicle's lane never depends on how far ahead the schedule was laid out
+        rng = np.random.default_rng([self._seed, n_old])
+        routes = self._flow_route[veh_flow[n_old:]]
+        draws = rng.random(len(routes))
+        for j, (rid, u) in enumerate(zip(routes.tolist(), draws.tolist(), strict=True)):
+            cands = self._route_first_lanes[rid]
+            first_lane[n_old + j] = cands[int(u * len(cands))] if len(cands) > 1 else cands[0]
+        self._veh_flow = veh_flow
+        self._veh_step = veh_step
+        self._veh_first_lane = first_lane
+        self._horizon_steps = n_steps
+        self._static = Static(
+            dt=self.dt,
+            n_lanes=self.network.n_lanes,
+            max_lanes=self._max_lanes,
+            yield_steps_yellow=round(self.timing.yellow / self.dt),
+            yield_steps_all_red=round(self.timing.all_red / self.dt),
+            turn_speed=self.turn_speed,
+            harsh_brake=self.harsh_brake,
+            stop_speed=STOP_SPEED,
+            ttc_bin_width=TTC_BIN_WIDTH,
+            **self._drv,
+            **self._routes,
+            veh_route=self._flow_route[veh_flow],
+            veh_first_lane=first_lane,
+            veh_emit_step=veh_step,
+            veh_params=np.ascontiguousarray(self.flows.vehicle[veh_flow], dtype=np.float64),
+        )
+        if hasattr(self, "_dyn") and n_old:
+            self._dyn = self._grow_dynamic(self._dyn, len(veh_flow))
+
+    def _new_dynamic(self, n_vehicles: int) -> Dynamic:
+        net = self.network
+        n_sig = len(self.signal_intersections)
+        return Dynamic(
+            veh_state=np.full(n_vehicles, PENDING, dtype=np.int8),
+            veh_drivable=np.full(n_vehicles, -1, dtype=np.int32),
+            veh_route_pos=np.zeros(n_vehicles, dtype=np.int32),
+            veh_dis=np.zeros(n_vehicles),
+            veh_speed=np.zeros(n_vehicles),
+            veh_acc=np.zeros(n_vehicles),
+            veh_next_speed=np.zeros(n_vehicles),
+            veh_enter_time=np.full(n_vehicles, -1.0),
+            veh_finish_time=np.full(n_vehicles, -1.0),
+            veh_distance=np.zeros(n_vehicles),
+            veh_free_time=np.zeros(n_vehicles),
+            veh_stops=np.zeros(n_vehicles, dtype=np.int32),
+            veh_wait=np.zeros(n_vehicles),
+            veh_wait_total=np.zeros(n_vehicles),
+            veh_incoming_time=np.zeros(n_vehicles),
+            veh_flags=np.zeros(n_vehicles, dtype=np.int8),
+            veh_wait_next=np.full(n_vehicles, -1, dtype=np.int32),
+            ring=np.full(self._ring_size, -1, dtype=np.int32),
+            ring_head=np.zeros(self.n_drivables, dtype=np.int32),
+            ring_count=np.zeros(self.n_drivables, dtype=np.int32),
+            wait_head=np.full(net.n_lanes, -1, dtype=np.int32),
+            wait_tail=np.full(net.n_lanes, -1, dtype=np.int32),
+            wait_count=np.zeros(net.n_lanes, dtype=np.int32),
+            signal_phase=np.zeros(n_sig, dtype=np.int32),
+            signal_target=np.zeros(n_sig, dtype=np.int32),
+            signal_mode=np.full(n_sig, MODE_GREEN, dtype=np.int8),
+            signal_timer=np.zeros(n_sig, dtype=np.int32),
+            signal_elapsed=np.zeros(n_sig),
+            roadlink_light=np.full(net.n_roadlinks, GREEN, dtype=np.int8),
+            counters=np.zeros(N_COUNTERS, dtype=np.int64),
+            totals=np.zeros(N_TOTALS),
+            ttc_hist=np.zeros(TTC_BINS + 1, dtype=np.int64),
+            signal_ttc_hist=np.zeros((n_sig, TTC_BINS + 1), dtype=np.int64),
+            signal_interval=np.zeros((n_sig, N_INTERVAL)),
+            veh_merge_prev=np.full(n_vehicles, -1, dtype=np.int32),
+            lane_merge_last=np.full(net.n_lanes, -1, dtype=np.int32),
+            move_vehicle=np.zeros(max(n_vehicles, 1), dtype=np.int32),
+            move_key=np.zeros(max(n_vehicles, 1)),
+        )
+
+    def _grow_dynamic(self, dy: Dynamic, n_vehicles: int) -> Dynamic:
+        fresh = self._new_dynamic(n_vehicles)
+        fields = {}
+        for name in Dynamic._fields:
+            old, new = getattr(dy, name), getattr(fresh, name)
+            if name.startswith("veh_") or name.startswith("move_"):
+                new[: len(old)] = old
+                fields[name] = new
+            else:
+                fields[name] = old
+        return Dynamic(**fields)
+
+    # ------------------------------------------------------------------ episode control
+    def reset(self, seed: int | None = None) -> None:
+        """Start over at time 0 (with a new seed for the first-lane draws, if given)."""
+        if seed is not None and int(seed) != self._seed:
+            self._seed = int(seed)
+            horizon = self._horizon_steps
+            self._horizon_steps = 0
+            del self._veh_flow
+            self._extend_schedule(horizon)
+        self._dyn = self._new_dynamic(len(self._veh_flow))
+        switched = np.zeros(len(self.signal_intersections), dtype=np.int8)
+        kernels.request_phases(
+            self._static,
+            self._dyn,
+            np.zeros(len(self.signal_intersections), dtype=np.int32),
+            switched,
+        )
+        for s in range(len(self.signal_intersections)):
+            kernels.set_signal_lights(self._static, self._dyn, s)
+        self.decisions = np.zeros(len(self.signal_intersections), dtype=np.int64)
+        self.switches = np.zeros(len(self.signal_intersections), dtype=np.int64)
+
+    @property
+    def seed(self) -> int:
+        """The seed of the current episode's random draws."""
+        return self._seed
+
+    @property
+    def time(self) -> float:
+        """Simulated seconds since the last reset."""
+        return float(self._dyn.counters[C_STEP]) * self.dt
+
+    @property
+    def steps(self) -> int:
+        """Steps simulated since the last reset."""
+        return int(self._dyn.counters[C_STEP])
+
+    def step(self, seconds: float) -> None:
+        """Advance the simulation by ``seconds`` (a whole number of steps) in one kernel call."""
+        self.run_steps(self._seconds_to_steps(seconds))
+
+    def run_steps(self, n_steps: int) -> None:
+        """Advance the simulation by ``n_steps`` steps of ``dt``."""
+        if n_steps < 0:
+            raise ConfigError(f"cannot step a negative number of steps ({n_steps})")
+        end = self.steps + n_steps
+        if end > self._horizon_steps:
+            self._extend_schedule(max(end, 2 * self._horizon_steps))
+        kernels.simulate(self._static, self._dyn, n_steps)
+
+    # ------------------------------------------------------------------ signals
+    @property
+    def n_signals(self) -> int:
+        """Number of signalised intersections (traffic-light controllers)."""
+        return len(self.signal_intersections)
+
+    def set_phases(self, phases: np.ndarray | list[int]) -> np.ndarray:
+        """Request a green phase per signal (index into its green phases; -1 = no request).
+
+        Counts one decision per signal with a request, and a switch where the phase changes.
+
+        Returns:
+            ``bool[n_signals]``: where a phase change started.
+        """
+        req = np.asarray(phases, dtype=np.int64)
+        if req.shape != (self.n_signals,):
+            raise ConfigError(f"set_phases needs {self.n_signals} phase indices, got {req.shape}")
+        bad = (req >= self.n_green_phases) | (req < -1)
+        if bad.any():
+            s = int(np.flatnonzero(bad)[0])
+            raise ConfigError(
+                f"phase {int(req[s])} for signal {self.signal_ids[s]} is out of range: it has "
+                f"{int(self.n_green_phases[s])} green phases (0..{int(self.n_green_phases[s]) - 1})"
+            )
+        switched = np.zeros(self.n_signals, dtype=np.int8)
+        kernels.request_phases(self._static, self._dyn, req.astype(np.int32), switched)
+        self.decisions += req >= 0
+        self.switches += switched.astype(bool)
+        return switched.astype(bool)
+
+    @property
+    def current_phases(self) -> np.ndarray:
+        """Index (into its green phases) of each signal's current phase, ``int32[n_signals]``."""
+        return self._dyn.signal_phase.copy()
+
+    @property
+    def target_phases(self) -> np.ndarray:
+        """Phase each signal is changing to (its current phase when settled)."""
+        return self._dyn.signal_target.copy()
+
+    @property
+    def signal_modes(self) -> np.ndarray:
+        """0 green, 1 yellow, 2 all-red, per signal, ``int8[n_signals]``."""
+        return self._dyn.signal_mode.copy()
+
+    @property
+    def phase_elapsed(self) -> np.ndarray:
+        """Seconds since each signal's current phase turned green, ``float64[n_signals]``."""
+        return self._dyn.signal_elapsed.copy()
+
+    def green_phase_ids(self, signal: int) -> np.ndarray:
+        """Local (file) phase indices of a signal's green phases."""
+        inter = self.signal_intersections[signal]
+        lo = self.signal_green_offsets[signal]
+        hi = self.signal_green_offsets[signal + 1]
+        return self.signal_green_phases[lo:hi] - self.network.intersection_phase_offsets[inter]
+
+    @property
+    def roadlink_light(self) -> np.ndarray:
+        """0 red, 1 green, 2 yellow per road link, ``int8[n_roadlinks]``."""
+        return self._dyn.roadlink_light.copy()
+
+    # ------------------------------------------------------------------ read-outs
+    @property
+    def state(self) -> Dynamic:
+        """The raw dynamic arrays (read-only use; see :mod:`c2t_env.core.state`)."""
+        return self._dyn
+
+    @property
+    def static(self) -> Static:
+        """The raw static arrays (see :mod:`c2t_env.core.state`)."""
+        return self._static
+
+    @property
+    def vehicle_flow(self) -> np.ndarray:
+        """Flow index of every vehicle of the schedule, in emission order."""
+        return self._veh_flow
+
+    def counts(self) -> dict[str, int]:
+        """Vehicles emitted, waiting to enter, running and finished so far."""
+        c = self._dyn.counters
+        return {
+            "emitted": int(c[C_EMITTED]),
+            "waiting": int(c[C_WAITING]),
+            "running": int(c[C_RUNNING]),
+            "finished": int(c[C_FINISHED]),
+        }
+
+    def average_travel_time(self) -> float:
+        """ATT as CityFlow's engine defines it.
+
+        (sum of finished trips' times + sum over every emitted, unfinished vehicle of
+        now - emission time) / (finished + unfinished). 0 when no vehicle was emitted.
+        """
+        dy = self._dyn
+        emitted = int(dy.counters[C_EMITTED])
+        if emitted == 0:
+            return 0.0
+        now = self.time
+        state = dy.veh_state[:emitted]
+        unfinished = state != 3
+        total = dy.totals[T_TRAVEL_TIME_FINISHED] + float(
+            np.sum(now - dy.veh_enter_time[:emitted][unfinished])
+        )
+        return total / emitted
+
+    def lane_vehicle_counts(self) -> np.ndarray:
+        """Vehicles on each lane (not counting entry buffers), ``int32[n_lanes]``."""
+        return self._dyn.ring_count[: self.network.n_lanes].copy()
+
+    def lane_waiting_counts(self) -> np.ndarray:
+        """Vehicles slower than 0.1 m/s on each lane, ``int32[n_lanes]``."""
+        out = np.zeros(self.network.n_lanes, dtype=np.int32)
+        kernels.lane_stopped_counts(self._static, self._dyn, out)
+        return out
+
+    def lane_front_vehicles(self) -> np.ndarray:
+        """Index of the vehicle nearest each lane's end, or -1, ``int32[n_lanes]``."""
+        out = np.zeros(self.network.n_lanes, dtype=np.int32)
+        kernels.lane_front_vehicles(self._static, self._dyn, out)
+        return out
+
+    def entry_buffer_counts(self) -> np.ndarray:
+        """Vehicles waiting to enter each lane, ``int32[n_lanes]``."""
+        return self._dyn.wait_count.copy()
+
+    def running_vehicles(self) -> tuple[np.ndarray, np.ndarray]:
+        """Running vehicles and their drivables, drivable by drivable, front first."""
+        n = int(self._dyn.counters[C_RUNNING])
+        veh = np.zeros(n, dtype=np.int32)
+        drv = np.zeros(n, dtype=np.int32)
+        got = kernels.gather_vehicles(self._static, self._dyn, veh, drv)
+        return veh[:got], drv[:got]
+
+    def begin_interval(self) -> None:
+        """Zero the per-signal statistics of the current decision interval."""
+        self._dyn.signal_interval[:] = 0.0
+        self._dyn.signal_ttc_hist[:] = 0
+
+    def oscillation_index(self) -> float:
+        """Phase switches per decision over all signals since reset, in [0, 1]."""
+        decisions = int(self.decisions.sum())
+        return float(self.switches.sum()) / decisions if decisions else 0.0
+
+    def __repr__(self) -> str:
+        return (
+            f"Engine({self.scenario.name!r}, signals={self.n_signals}, lanes="
+            f"{self.network.n_lanes}, vehicles={len(self._veh_flow)}, t={self.time:g} s)"
+        )
+
+
+def expected_steps(seconds: float, dt: float) -> int:
+    """Number of steps of ``dt`` in ``seconds`` (rounded up)."""
+    return math.ceil(seconds / dt - 1e-9)

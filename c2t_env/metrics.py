@@ -1,0 +1,265 @@
+"""Network, safety and signal metrics, and the per-intersection records of a decision interval.
+
+Network metrics (:func:`network_metrics`), each over the episode so far:
+
+* ``att`` (s): average travel time as CityFlow's engine defines it: (sum of finished trips' times
+  + sum over every emitted, unfinished vehicle of now - emission time) / (finished + unfinished).
+  Vehicles still waiting to enter count.
+* ``throughput`` (veh): vehicles that finished their route.
+* ``delay`` (s): mean over emitted vehicles of time in the network (waiting to enter included)
+  minus the free-flow time of the distance they drove (at min(vehicle, lane) speed limit).
+* ``stops_per_vehicle``: mean number of moving-to-stopped (< 0.1 m/s) transitions per emitted
+  vehicle.
+* ``mean_speed`` (m/s) and ``speed_variance`` (m^2/s^2) over all running vehicle-steps.
+* ``ttc_p10``, ``ttc_p25``, ``ttc_p50`` (s): percentiles of rear-end time-to-collision,
+  gap / (v_follower - v_leader), over every closing follower-leader pair and step; from a
+  histogram with 0.05 s bins (linear inside a bin); values of 50 s and more are reported as 50.
+  NaN when no pair was closing.
+* ``harsh_brakes_per_km``: onsets of braking harder than -3 m/s^2 per vehicle-kilometre driven.
+* ``red_light_violations``: vehicles that entered a junction on red.
+* ``oscillation``: phase switches per decision over all signals, in [0, 1].
+* LLMLight's protocol (REFERENCE.md section 4), for comparison with published tables:
+  ``llm_att`` (s): per vehicle, the time spent on the signals' incoming lanes, unfinished vehicles
+  counted to now, averaged over vehicles that entered; ``aql`` (veh): mean over decision points of
+  the number of waiting (< 0.1 m/s) vehicles on the signals' incoming lanes; ``awt`` (s): mean over
+  decision points of the mean current waiting time (seconds since it last moved) of those vehicles.
+  ``aql`` and ``awt`` need an :class:`EpisodeRecorder` sampled at the decision points.
+
+Per-intersection records (:func:`intersection_records`), over the current decision interval
+(since the last :meth:`~c2t_env.engine.Engine.begin_interval`), one row per signal with the fields
+of the paper's caption schema, dtype :data:`RECORD_DTYPE`.
+"""
+
+from __future__ import annotations
+
+import math
+
+import numpy as np
+
+from c2t_env.core.state import (
+    C_FINISHED,
+    C_HARSH,
+    C_RED_RUNS,
+    C_TTC_SAMPLES,
+    C_VEHICLE_STEPS,
+    FINISHED,
+    I_DELAY,
+    I_DILEMMA,
+    I_HARSH,
+    I_RED_RUNS,
+    I_STEPS,
+    I_THROUGHPUT,
+    I_VEHICLE_STEPS,
+    PENDING,
+    T_DISTANCE,
+    T_SPEED_SQ_SUM,
+    T_SPEED_SUM,
+)
+from c2t_env.engine import STOP_SPEED, TTC_BIN_WIDTH, Engine
+from c2t_env.layout import APPROACH_SIDES, N_APPROACHES, SignalLayout
+
+#: Cap of the TTC histogram (s): percentiles at or above it are reported as this value.
+TTC_CAP = 50.0
+
+#: Fields of one intersection record (one signal, one decision interval).
+RECORD_DTYPE = np.dtype(
+    [
+        ("signal", np.int32),  # signal index
+        ("time", np.float64),  # simulation time at the end of the interval (s)
+        ("phase", np.int32),  # current green phase (index into the signal's green phases)
+        ("elapsed", np.float64),  # seconds since the current phase turned green
+        ("changing", np.int8),  # 1 while in yellow or all-red
+        ("queue", np.float64, (N_APPROACHES,)),  # stopped vehicles per approach (N, E, S, W)
+        ("pressure", np.float64, (N_APPROACHES,)),  # movement pressure summed per approach
+        ("vehicles", np.float64, (N_APPROACHES,)),  # vehicles per approach
+        ("delay", np.float64),  # seconds lost per vehicle present during the interval
+        ("throughput", np.float64),  # vehicles that crossed the stop lines in the interval
+        ("ttc_p10", np.float64),  # rear-end TTC 10th percentile (s), NaN if none closing
+        ("ttc_p50", np.float64),  # rear-end TTC median (s), NaN if none closing
+        ("harsh_brakes", np.float64),  # harsh-brake onsets in the interval
+        ("red_light_risk", np.int8),  # 1 if a vehicle ran or could not stop for red/yellow
+        ("near_speed", np.float64),  # speed of the vehicle nearest a stop line (m/s), NaN if none
+        ("near_acc", np.float64),  # its acceleration (m/s^2)
+        ("near_distance", np.float64),  # its distance to the stop line (m)
+    ]
+)
+
+
+def ttc_percentiles(hist: np.ndarray, quantiles: tuple[float, ...]) -> np.ndarray:
+    """Percentiles of a TTC histogram (bins of ``TTC_BIN_WIDTH`` s, last bin = overflow).
+
+    Args:
+        hist: ``int64[n_bins + 1]`` counts.
+        quantiles: Quantiles in (0, 1).
+
+    Returns:
+        ``float64[len(quantiles)]``: NaN where the histogram is empty; ``TTC_CAP`` where the
+        quantile falls in the overflow bin.
+    """
+    total = int(hist.sum())
+    out = np.full(len(quantiles), np.nan)
+    if total == 0:
+        return out
+    cum = np.cumsum(hist)
+    n_bins = len(hist) - 1
+    for i, q in enumerate(quantiles):
+        target = q * total
+        b = int(np.searchsorted(cum, target, side="left"))
+        if b >= n_bins:
+            out[i] = min(TTC_CAP, n_bins * TTC_BIN_WIDTH)
+            continue
+        before = cum[b - 1] if b > 0 else 0
+        frac = (target - before) / hist[b] if hist[b] else 0.0
+        out[i] = (b + frac) * TTC_BIN_WIDTH
+    return out
+
+
+class EpisodeRecorder:
+    """Samples the LLMLight protocol's queue and waiting time at decision points.
+
+    Pass :meth:`sample` as ``on_decision`` to :func:`c2t_env.controllers.run_controller`.
+    """
+
+    def __init__(self, engine: Engine) -> None:
+        self.engine = engine
+        layout = SignalLayout.build(engine.network, engine.signal_intersections)
+        self._incoming = np.zeros(engine.network.n_lanes, dtype=bool)
+        self._incoming[layout.incoming_lanes] = True
+        self.queue_samples: list[float] = []
+        self.wait_samples: list[float] = []
+
+    def sample(self, engine: Engine | None = None) -> None:
+        """Record the waiting vehicles on the signals' incoming lanes now."""
+        engine = engine or self.engine
+        veh, drv = engine.running_vehicles()
+        lanes = drv < engine.network.n_lanes
+        veh, drv = veh[lanes], drv[lanes]
+        dy = engine.state
+        waiting = self._incoming[drv] & (dy.veh_speed[veh] < STOP_SPEED)
+        self.queue_samples.append(float(waiting.sum()))
+        waits = dy.veh_wait[veh[waiting]]
+        self.wait_samples.append(float(waits.mean()) if len(waits) else 0.0)
+
+    @property
+    def aql(self) -> float:
+        """Mean sampled queue (veh), NaN before the first sample."""
+        return float(np.mean(self.queue_samples)) if self.queue_samples else math.nan
+
+    @property
+    def awt(self) -> float:
+        """Mean sampled current waiting time (s), NaN before the first sample."""
+        return float(np.mean(self.wait_samples)) if self.wait_samples else math.nan
+
+
+def network_metrics(engine: Engine, recorder: EpisodeRecorder | None = None) -> dict[str, float]:
+    """All network metrics of the episode so far (see the module docstring)."""
+    dy = engine.state
+    c = dy.counters
+    t = dy.totals
+    now = engine.time
+    emitted = int(dy.counters[0])
+    state = dy.veh_state[:emitted]
+    enter = dy.veh_enter_time[:emitted]
+    finish = dy.veh_finish_time[:emitted]
+    in_network = np.where(state == FINISHED, finish, now) - enter
+    delay = in_network - dy.veh_free_time[:emitted]
+    vehicle_steps = int(c[C_VEHICLE_STEPS])
+    mean_speed = t[T_SPEED_SUM] / vehicle_steps if vehicle_steps else math.nan
+    speed_var = t[T_SPEED_SQ_SUM] / vehicle_steps - mean_speed**2 if vehicle_steps else math.nan
+    p10, p25, p50 = ttc_percentiles(dy.ttc_hist, (0.10, 0.25, 0.50))
+    km = t[T_DISTANCE] / 1000.0
+    entered = state[state != PENDING]
+    entered_mask = dy.veh_state[:emitted] >= 2  # running or finished: they reached a lane
+    del entered
+    llm_att = (
+        float(dy.veh_incoming_time[:emitted][entered_mask].mean()) if entered_mask.any() else 0.0
+    )
+    return {
+        "time": now,
+        "emitted": emitted,
+        "finished": int(c[C_FINISHED]),
+        "running": engine.counts()["running"],
+        "waiting": engine.counts()["waiting"],
+        "att": engine.average_travel_time(),
+        "throughput": int(c[C_FINISHED]),
+        "delay": float(delay.mean()) if emitted else 0.0,
+        "stops_per_vehicle": float(dy.veh_stops[:emitted].mean()) if emitted else 0.0,
+        "mean_speed": float(mean_speed),
+        "speed_variance": float(max(speed_var, 0.0)) if vehicle_steps else math.nan,
+        "ttc_p10": float(p10),
+        "ttc_p25": float(p25),
+        "ttc_p50": float(p50),
+        "ttc_samples": int(c[C_TTC_SAMPLES]),
+        "harsh_brakes": int(c[C_HARSH]),
+        "harsh_brakes_per_km": float(c[C_HARSH] / km) if km > 0 else 0.0,
+        "red_light_violations": int(c[C_RED_RUNS]),
+        "oscillation": engine.oscillation_index(),
+        "llm_att": llm_att,
+        "aql": recorder.aql if recorder is not None else math.nan,
+        "awt": recorder.awt if recorder is not None else math.nan,
+        "vehicle_steps": vehicle_steps,
+    }
+
+
+def intersection_records(engine: Engine, layout: SignalLayout | None = None) -> np.ndarray:
+    """One :data:`RECORD_DTYPE` row per signal for the current decision interval."""
+    layout = layout or SignalLayout.build(engine.network, engine.signal_intersections)
+    dy = engine.state
+    n_sig = engine.n_signals
+    rec = np.zeros(n_sig, dtype=RECORD_DTYPE)
+    rec["signal"] = np.arange(n_sig)
+    rec["time"] = engine.time
+    rec["phase"] = dy.signal_phase
+    rec["elapsed"] = dy.signal_elapsed
+    rec["changing"] = dy.signal_mode != 0
+    counts = engine.lane_vehicle_counts()
+    rec["vehicles"] = layout.approach_sums(counts)
+    rec["queue"] = layout.approach_sums(engine.lane_waiting_counts())
+    pressure = layout.movement_pressure(counts)
+    per_approach = np.zeros((n_sig, N_APPROACHES))
+    net = engine.network
+    rl_signal = engine.static.roadlink_signal
+    ok = (rl_signal >= 0) & (layout.roadlink_approach >= 0)
+    np.add.at(per_approach, (rl_signal[ok], layout.roadlink_approach[ok]), pressure[ok])
+    rec["pressure"] = per_approach
+    iv = dy.signal_interval
+    present = np.where(
+        iv[:, I_STEPS] > 0, iv[:, I_VEHICLE_STEPS] / np.maximum(iv[:, I_STEPS], 1), 0
+    )
+    rec["delay"] = np.where(present > 0, iv[:, I_DELAY] / np.maximum(present, 1e-12), 0.0)
+    rec["throughput"] = iv[:, I_THROUGHPUT]
+    rec["harsh_brakes"] = iv[:, I_HARSH]
+    rec["red_light_risk"] = (iv[:, I_RED_RUNS] + iv[:, I_DILEMMA]) > 0
+    for s in range(n_sig):
+        rec["ttc_p10"][s], rec["ttc_p50"][s] = ttc_percentiles(dy.signal_ttc_hist[s], (0.1, 0.5))
+    # the vehicle nearest a stop line, over each signal's approach lanes
+    front = engine.lane_front_vehicles()
+    rec["near_speed"] = np.nan
+    rec["near_acc"] = np.nan
+    rec["near_distance"] = np.nan
+    lane_len = net.lane_length
+    offsets = layout.approach_lane_offsets
+    for s in range(n_sig):
+        lanes = layout.approach_lanes[offsets[s * N_APPROACHES] : offsets[(s + 1) * N_APPROACHES]]
+        veh = front[lanes]
+        has = veh >= 0
+        if not has.any():
+            continue
+        dist = lane_len[lanes[has]] - dy.veh_dis[veh[has]]
+        j = int(np.argmin(dist))
+        v = veh[has][j]
+        rec["near_speed"][s] = dy.veh_speed[v]
+        rec["near_acc"][s] = dy.veh_acc[v]
+        rec["near_distance"][s] = dist[j]
+    return rec
+
+
+__all__ = [
+    "APPROACH_SIDES",
+    "RECORD_DTYPE",
+    "TTC_CAP",
+    "EpisodeRecorder",
+    "intersection_records",
+    "network_metrics",
+    "ttc_percentiles",
+]

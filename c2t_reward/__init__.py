@@ -1,0 +1,1 @@
+"""C2T reward layer (captions, judges, scorer, wrapper)."""
