@@ -430,6 +430,7 @@ class Engine:
             veh_state=np.full(n_vehicles, PENDING, dtype=np.int8),
             veh_drivable=np.full(n_vehicles, -1, dtype=np.int32),
             veh_route_pos=np.zeros(n_vehicles, dtype=np.int32),
+            veh_next_link=np.full(n_vehicles, -1, dtype=np.int32),
             veh_dis=np.zeros(n_vehicles),
             veh_speed=np.zeros(n_vehicles),
             veh_acc=np.zeros(n_vehicles),

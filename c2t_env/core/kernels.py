@@ -31,12 +31,14 @@ import numpy as np
 from numba import njit
 
 from c2t_env.core.state import (
+    C_ARRIVAL_CLAMPS,
     C_CLAMPS,
     C_DILEMMA,
     C_EMITTED,
     C_FINISHED,
     C_HARSH,
     C_NEXT_EMIT,
+    C_OVERLAPS,
     C_RED_RUNS,
     C_RUNNING,
     C_STEP,
@@ -79,6 +81,7 @@ from c2t_env.scenarios.network import (
 EPS = 1e-8  # CityFlow's epsilon in the stop-before rule
 FLAG_MOVED = 1  # veh_flags bit: the vehicle has moved once (a later stop counts as a stop)
 FLAG_HARSH = 2  # veh_flags bit: the vehicle braked harshly in the previous step
+MAX_MERGE_LINKS = 16  # lane links merged into one lane; more are not ordered (never in datasets)
 MAX_PATH_LOOKAHEAD = 64  # drivables a leader search may cross (the distance limit ends it first)
 
 _jit = njit(cache=True, error_model="numpy", nogil=True)
@@ -86,6 +89,12 @@ _inline = njit(cache=True, error_model="numpy", nogil=True, inline="always")
 
 
 # ----------------------------------------------------------------------------- scalar helpers
+@_inline
+def wrap(slot, cap):
+    """``slot % cap`` for ``0 <= slot < 2 * cap`` without an integer division."""
+    return slot - cap if slot >= cap else slot
+
+
 @_inline
 def no_collision_speed(v_lead, dec_lead, v_follow, dec_follow, gap, dt, target_gap):
     """Largest next speed that keeps ``target_gap`` if both brake at the given decelerations.
@@ -298,6 +307,12 @@ def enter_vehicles(st, dy):
     state = dy.veh_state
     drivable = dy.veh_drivable
     route_pos = dy.veh_route_pos
+    next_link = dy.veh_next_link
+    veh_route = st.veh_route
+    route_offsets = st.route_offsets
+    route_link_offsets = st.route_link_offsets
+    route_link_table = st.route_link_table
+    lane_index = st.lane_index
     dis = dy.veh_dis
     speed = dy.veh_speed
     acc = dy.veh_acc
@@ -309,18 +324,23 @@ def enter_vehicles(st, dy):
         n = ring_count[lane]
         cap = ring_capacity[lane]
         if n > 0:
-            tail = ring[ring_offset[lane] + (ring_head[lane] + n - 1) % cap]
+            tail = ring[ring_offset[lane] + wrap(ring_head[lane] + n - 1, cap)]
             if dis[tail] <= params[tail, V_LENGTH] + params[v, V_MIN_GAP]:
                 continue
         if n >= cap:
             continue
         wait_head[lane] = wait_next[v]
         wait_count[lane] -= 1
-        ring[ring_offset[lane] + (ring_head[lane] + n) % cap] = v
+        ring[ring_offset[lane] + wrap(ring_head[lane] + n, cap)] = v
         ring_count[lane] = n + 1
         state[v] = RUNNING
         drivable[v] = lane
         route_pos[v] = 0
+        r = veh_route[v]
+        nl = -1
+        if route_offsets[r + 1] - route_offsets[r] > 1:
+            nl = route_link_table[route_link_offsets[r] + lane_index[lane]]
+        next_link[v] = nl
         dis[v] = 0.0
         speed[v] = 0.0
         acc[v] = 0.0
@@ -330,51 +350,83 @@ def enter_vehicles(st, dy):
 
 @_jit
 def order_merges(st, dy):
-    """Order the vehicles on all lane links into each lane by distance to that lane.
+    """Order the vehicles about to merge into each lane by their distance to that lane.
 
-    Writes ``veh_merge_prev`` (the vehicle just ahead in the merge, -1 for the first) and
-    ``lane_merge_last`` (the last vehicle of each lane's merge, -1 if none).
+    The merge of a lane holds the vehicles on the lane links into it and, for each of those links,
+    the front vehicle of its start lane when that vehicle will take the link, the link is not red
+    and the vehicle is within its junction-approach distance (so two vehicles from different
+    approaches never reach the lane in the same step unaware of each other).
+
+    Writes ``veh_merge_prev`` (the vehicle just ahead in the merge, -1 for the first or for a
+    vehicle in no merge) and ``lane_merge_last`` (the last vehicle of each merge, -1 if none).
     """
+    dt = st.dt
     n_lanes = st.n_lanes
     length = st.drv_length
     in_off = st.lane_in_offsets
     in_links = st.lane_in_links
+    link_start = st.link_start_lane
+    link_rl = st.link_roadlink
     prio = st.link_priority
+    params = st.veh_params
     ring = dy.ring
     ring_offset = st.ring_offset
     ring_capacity = st.ring_capacity
     ring_head = dy.ring_head
     ring_count = dy.ring_count
     dis = dy.veh_dis
+    next_link = dy.veh_next_link
+    light = dy.roadlink_light
     merge_prev = dy.veh_merge_prev
     merge_last = dy.lane_merge_last
-    pos = np.zeros(16, dtype=np.int64)
+    pos = np.zeros(MAX_MERGE_LINKS, dtype=np.int64)
+    count = np.zeros(MAX_MERGE_LINKS, dtype=np.int64)
+    extra = np.zeros(MAX_MERGE_LINKS, dtype=np.int64)
+    # vehicles in no merge this step must not keep last step's leader
+    for d in range(n_lanes):
+        if ring_count[d] > 0:
+            merge_prev[ring[ring_offset[d] + ring_head[d]]] = -1
+    for d in range(n_lanes, length.shape[0]):
+        for k in range(ring_count[d]):
+            merge_prev[ring[ring_offset[d] + wrap(ring_head[d] + k, ring_capacity[d])]] = -1
     for lane in range(n_lanes):
         lo = in_off[lane]
-        hi = in_off[lane + 1]
+        k_links = min(in_off[lane + 1] - lo, MAX_MERGE_LINKS)
         total = 0
-        for j in range(lo, hi):
-            total += ring_count[n_lanes + in_links[j]]
+        for j in range(k_links):
+            link = in_links[lo + j]
+            count[j] = ring_count[n_lanes + link]
+            pos[j] = 0
+            extra[j] = -1
+            start = link_start[link]
+            if ring_count[start] > 0 and light[link_rl[link]] != RED:
+                f = ring[ring_offset[start] + ring_head[start]]
+                if next_link[f] == link:
+                    vmax = params[f, V_MAX_SPEED]
+                    approach = vmax * vmax / params[f, V_USUAL_NEG_ACC] / 2.0 + vmax * dt * 2.0
+                    if length[start] - dis[f] <= approach:
+                        extra[j] = f
+                        count[j] += 1
+            total += count[j]
         if total == 0:
             merge_last[lane] = -1
             continue
-        k_links = hi - lo
-        if k_links > 16:
-            k_links = 16  # more than 16 links into one lane: later ones are not merged
-        for j in range(k_links):
-            pos[j] = 0
         prev = -1
         for _ in range(total):
             best_j = -1
             best_v = -1
             best_rem = 0.0
             for j in range(k_links):
+                if pos[j] >= count[j]:
+                    continue
                 link = in_links[lo + j]
                 d = n_lanes + link
-                if pos[j] >= ring_count[d]:
-                    continue
-                v = ring[ring_offset[d] + (ring_head[d] + pos[j]) % ring_capacity[d]]
-                rem = length[d] - dis[v]
+                if pos[j] < ring_count[d]:
+                    v = ring[ring_offset[d] + wrap(ring_head[d] + pos[j], ring_capacity[d])]
+                    rem = length[d] - dis[v]
+                else:
+                    v = extra[j]
+                    rem = length[link_start[link]] - dis[v] + length[d]
                 if best_j < 0 or merge_key_before(
                     rem,
                     prio[link],
@@ -386,8 +438,6 @@ def order_merges(st, dy):
                     best_j = j
                     best_v = v
                     best_rem = rem
-            if best_j < 0:
-                break
             pos[best_j] += 1
             merge_prev[best_v] = prev
             prev = best_v
@@ -423,6 +473,8 @@ def decide_speeds(st, dy):
     dis = dy.veh_dis
     speed_of = dy.veh_speed
     route_pos_of = dy.veh_route_pos
+    next_link_of = dy.veh_next_link
+    drivable_of = dy.veh_drivable
     next_speed = dy.veh_next_speed
     merge_prev = dy.veh_merge_prev
     merge_last = dy.lane_merge_last
@@ -445,7 +497,7 @@ def decide_speeds(st, dy):
         cap = ring_capacity[d]
         head = ring_head[d]
         for k in range(n):
-            v = ring[base + (head + k) % cap]
+            v = ring[base + wrap(head + k, cap)]
             speed = speed_of[v]
             vmax = params[v, V_MAX_SPEED]
             vn = min(vmax, speed + params[v, V_MAX_POS_ACC] * dt, drv_max_speed[d])
@@ -457,11 +509,14 @@ def decide_speeds(st, dy):
                 # the merge order covers this link's own queue and the sibling links
                 u = merge_prev[v]
                 if u >= 0:
-                    u_d = dy.veh_drivable[u]
+                    u_d = drivable_of[u]
+                    rem_u = length[u_d] - dis[u]
+                    if u_d < n_lanes:  # a vehicle about to enter its own link into the lane
+                        rem_u += length[n_lanes + next_link_of[u]]
                     leader = u
-                    gap = (d_len - dis[v]) - (length[u_d] - dis[u]) - params[u, V_LENGTH]
+                    gap = (d_len - dis[v]) - rem_u - params[u, V_LENGTH]
             elif k > 0:
-                leader = ring[base + (head + k - 1) % cap]
+                leader = ring[base + wrap(head + k - 1, cap)]
                 gap = dis[leader] - params[leader, V_LENGTH] - dis[v]
             if leader < 0 and k == 0:
                 # search ahead along the path, as CityFlow does for a drivable's front vehicle
@@ -472,12 +527,15 @@ def decide_speeds(st, dy):
                 for _ in range(MAX_PATH_LOOKAHEAD):
                     # next drivable on the path
                     if cur < n_lanes:
-                        r = veh_route[v]
-                        if rpos >= route_offsets[r + 1] - route_offsets[r] - 1:
-                            break
-                        nl = route_link_table[
-                            route_link_offsets[r] + rpos * max_lanes + lane_index[cur]
-                        ]
+                        if cur == d:
+                            nl = next_link_of[v]
+                        else:
+                            r = veh_route[v]
+                            if rpos >= route_offsets[r + 1] - route_offsets[r] - 1:
+                                break
+                            nl = route_link_table[
+                                route_link_offsets[r] + rpos * max_lanes + lane_index[cur]
+                            ]
                         if nl < 0:
                             break
                         nxt = n_lanes + nl
@@ -492,7 +550,8 @@ def decide_speeds(st, dy):
                             cj = ring_count[dj]
                             if cj > 0:
                                 u = ring[
-                                    ring_offset[dj] + (ring_head[dj] + cj - 1) % ring_capacity[dj]
+                                    ring_offset[dj]
+                                    + wrap(ring_head[dj] + cj - 1, ring_capacity[dj])
                                 ]
                                 g = dist + dis[u] - params[u, V_LENGTH]
                                 if leader < 0 or g < gap:
@@ -500,11 +559,15 @@ def decide_speeds(st, dy):
                                     gap = g
                         # the last vehicle merging into the same end lane from another lane
                         rem_me = dist + length[nxt]
-                        u = merge_last[link_end[nxt - n_lanes]]
+                        u = merge_prev[v] if cur == d else -1
+                        if u < 0:
+                            u = merge_last[link_end[nxt - n_lanes]]
                         while u >= 0:
-                            u_d = dy.veh_drivable[u]
+                            u_d = drivable_of[u]
                             rem_u = length[u_d] - dis[u]
-                            if rem_u < rem_me:
+                            if u_d < n_lanes:
+                                rem_u += length[n_lanes + next_link_of[u]]
+                            if u != v and rem_u < rem_me:
                                 g = rem_me - rem_u - params[u, V_LENGTH]
                                 if leader < 0 or g < gap:
                                     leader = u
@@ -517,7 +580,7 @@ def decide_speeds(st, dy):
                         cj = ring_count[nxt]
                         if cj > 0:
                             u = ring[
-                                ring_offset[nxt] + (ring_head[nxt] + cj - 1) % ring_capacity[nxt]
+                                ring_offset[nxt] + wrap(ring_head[nxt] + cj - 1, ring_capacity[nxt])
                             ]
                             leader = u
                             gap = dist + dis[u] - params[u, V_LENGTH]
@@ -556,15 +619,11 @@ def decide_speeds(st, dy):
 
             # ---- junction ahead: red/yellow, full end lane, turn speed
             if not is_link:
-                r = veh_route[v]
-                rpos = route_pos_of[v]
-                if rpos < route_offsets[r + 1] - route_offsets[r] - 1:
-                    link = route_link_table[
-                        route_link_offsets[r] + rpos * max_lanes + lane_index[d]
-                    ]
+                link = next_link_of[v]
+                if link >= 0:
                     distance = d_len - dis[v]
                     approach = vmax * vmax / params[v, V_USUAL_NEG_ACC] / 2.0 + vmax * dt * 2.0
-                    if link >= 0 and distance <= approach:
+                    if distance <= approach:
                         lt = light[link_rl[link]]
                         blocked = lt != GREEN
                         if not blocked:
@@ -572,7 +631,7 @@ def decide_speeds(st, dy):
                             ce = ring_count[e]
                             if ce > 0:
                                 t = ring[
-                                    ring_offset[e] + (ring_head[e] + ce - 1) % ring_capacity[e]
+                                    ring_offset[e] + wrap(ring_head[e] + ce - 1, ring_capacity[e])
                                 ]
                                 can_enter = (
                                     dis[t] > params[t, V_LENGTH] + params[v, V_LENGTH]
@@ -634,6 +693,7 @@ def move_vehicles(st, dy, now):
     state = dy.veh_state
     drivable = dy.veh_drivable
     route_pos_of = dy.veh_route_pos
+    next_link_of = dy.veh_next_link
     dis = dy.veh_dis
     speed_of = dy.veh_speed
     acc_of = dy.veh_acc
@@ -655,6 +715,9 @@ def move_vehicles(st, dy, now):
     move_key = dy.move_key
 
     n_moves = 0
+    speed_sum = 0.0
+    speed_sq_sum = 0.0
+    distance_sum = 0.0
     for d in range(length.shape[0]):
         n = ring_count[d]
         if n == 0:
@@ -671,7 +734,7 @@ def move_vehicles(st, dy, now):
         leader_len = 0.0
         leader_speed = 0.0
         for k in range(n):
-            v = ring[base + (head + k) % cap]
+            v = ring[base + wrap(head + k, cap)]
             speed = speed_of[v]
             vn = next_speed[v]
             if vn < 0.0:
@@ -714,9 +777,9 @@ def move_vehicles(st, dy, now):
             acc_of[v] = acc
             speed_of[v] = vn
             dis[v] = new_dis
-            totals[T_SPEED_SUM] += vn
-            totals[T_SPEED_SQ_SUM] += vn * vn
-            totals[T_DISTANCE] += delta
+            speed_sum += vn
+            speed_sq_sum += vn * vn
+            distance_sum += delta
             if owner >= 0:
                 sig_iv[owner, I_DELAY] += dt - delta / v_free
                 sig_iv[owner, I_VEHICLE_STEPS] += 1.0
@@ -730,9 +793,12 @@ def move_vehicles(st, dy, now):
                 move_vehicle[n_moves] = v
                 n_moves += 1
         if n_leave > 0:
-            ring_head[d] = (head + n_leave) % cap
+            ring_head[d] = wrap(head + n_leave, cap)
             ring_count[d] = n - n_leave
     counters[C_VEHICLE_STEPS] += counters[C_RUNNING]
+    totals[T_SPEED_SUM] += speed_sum
+    totals[T_SPEED_SQ_SUM] += speed_sq_sum
+    totals[T_DISTANCE] += distance_sum
 
     # follow each leaving vehicle along its path; finish it at the end of its route
     n_keep = 0
@@ -774,6 +840,12 @@ def move_vehicles(st, dy, now):
         drivable[v] = d
         dis[v] = x
         route_pos_of[v] = rpos
+        if d < n_lanes:
+            r = veh_route[v]
+            nl = -1
+            if rpos < route_offsets[r + 1] - route_offsets[r] - 1:
+                nl = route_link_table[route_link_offsets[r] + rpos * max_lanes + lane_index[d]]
+            next_link_of[v] = nl
         move_vehicle[n_keep] = v
         # arrivals on the same drivable are queued farthest first
         move_key[n_keep] = d * 1.0e7 - x
@@ -788,15 +860,17 @@ def move_vehicles(st, dy, now):
         n = ring_count[d]
         cap = ring_capacity[d]
         if n > 0:
-            tail = ring[ring_offset[d] + (ring_head[d] + n - 1) % cap]
+            tail = ring[ring_offset[d] + wrap(ring_head[d] + n - 1, cap)]
             limit = dis[tail] - params[tail, V_LENGTH]
             if dis[v] > limit:
+                if limit < 0.0:
+                    counters[C_OVERLAPS] += 1
                 dis[v] = max(limit, 0.0)
                 speed_of[v] = min(speed_of[v], speed_of[tail])
-                counters[C_CLAMPS] += 1
+                counters[C_ARRIVAL_CLAMPS] += 1
         if n >= cap:
             raise RuntimeError("c2t core: a drivable's vehicle queue overflowed")
-        ring[ring_offset[d] + (ring_head[d] + n) % cap] = v
+        ring[ring_offset[d] + wrap(ring_head[d] + n, cap)] = v
         ring_count[d] = n + 1
 
 
@@ -884,7 +958,7 @@ def lane_stopped_counts(st, dy, out):
     for d in range(st.n_lanes):
         c = 0
         for k in range(ring_count[d]):
-            if speed[ring[ring_offset[d] + (ring_head[d] + k) % ring_capacity[d]]] < stop_speed:
+            if speed[ring[ring_offset[d] + wrap(ring_head[d] + k, ring_capacity[d])]] < stop_speed:
                 c += 1
         out[d] = c
 
@@ -911,7 +985,7 @@ def gather_vehicles(st, dy, out_vehicle, out_drivable):
     j = 0
     for d in range(ring_count.shape[0]):
         for k in range(ring_count[d]):
-            out_vehicle[j] = ring[ring_offset[d] + (ring_head[d] + k) % ring_capacity[d]]
+            out_vehicle[j] = ring[ring_offset[d] + wrap(ring_head[d] + k, ring_capacity[d])]
             out_drivable[j] = d
             j += 1
     return j

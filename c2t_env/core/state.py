@@ -43,6 +43,8 @@ C_CLAMPS = 8  # position corrections that kept two vehicles from overlapping (sh
 C_VEHICLE_STEPS = 9  # sum over steps of running vehicles
 C_DILEMMA = 10  # vehicle-steps in which a vehicle could not stop for a red or yellow light
 C_TTC_SAMPLES = 11  # closing follower-leader pairs counted into the TTC histogram
+C_ARRIVAL_CLAMPS = 12  # arrivals on a drivable put back behind its tail (merge corrections)
+C_OVERLAPS = 13  # arrivals that could not be put fully behind the tail (overlap of < 1 length)
 N_COUNTERS = 16
 
 # Indices into Dynamic.totals (float64).
@@ -125,6 +127,7 @@ Dynamic = namedtuple(
         "veh_state",  # int8: PENDING/WAITING/RUNNING/FINISHED
         "veh_drivable",  # int32
         "veh_route_pos",  # int32: position in the route of the current (or last) road
+        "veh_next_link",  # int32: on a lane, the lane link the vehicle takes next (-1: route ends)
         "veh_dis",  # float64: distance of the front bumper from the drivable's start (m)
         "veh_speed",  # float64 (m/s)
         "veh_acc",  # float64: acceleration of the last step (m/s^2)

@@ -1,0 +1,493 @@
+"""The ``c2t`` command line: run a controller on a scenario, list scenarios, write built-ins.
+
+Commands:
+
+* ``c2t simulate``: run a classic controller on a named scenario or a CityFlow roadnet/flow pair
+  and print every metric of :func:`c2t_env.metrics.network_metrics` (optionally to JSON).
+* ``c2t scenarios``: the built-in and dataset scenario names, with descriptions.
+* ``c2t generate``: write a built-in scenario's CityFlow roadnet and flow JSON.
+
+Every error a user can cause (a :class:`~c2t_env.errors.C2TError`) prints ``error: <message>``
+on stderr and exits with code 2, without a traceback. Heavy modules (numpy, numba, rich, tqdm,
+the engine) are imported inside the command functions so that ``c2t --help`` stays fast.
+"""
+
+from __future__ import annotations
+
+import argparse
+import math
+import sys
+from typing import Any
+
+from c2t_env.errors import C2TError, ConfigError
+
+#: Exit code for errors a user caused (argparse uses the same code for bad options).
+EXIT_USAGE = 2
+
+#: Row groups of the metrics table, in display order.
+METRIC_GROUPS: tuple[str, ...] = ("efficiency", "LLMLight protocol", "safety", "signals", "run")
+
+#: Every metric of ``network_metrics`` (plus the run's timing): (group, unit, one-line meaning).
+#: Metrics that ``network_metrics`` gains later and are missing here are shown under "other".
+METRIC_INFO: dict[str, tuple[str, str, str]] = {
+    "time": ("efficiency", "s", "simulated time at the end of the run"),
+    "emitted": ("efficiency", "veh", "vehicles the flows have emitted so far"),
+    "finished": ("efficiency", "veh", "vehicles that completed their route"),
+    "running": ("efficiency", "veh", "vehicles on a lane or inside a junction now"),
+    "waiting": ("efficiency", "veh", "emitted vehicles still waiting to enter their first lane"),
+    "att": (
+        "efficiency",
+        "s",
+        "average travel time as CityFlow defines it: finished trips, plus every unfinished "
+        "vehicle counted to now (waiting ones included)",
+    ),
+    "throughput": ("efficiency", "veh", "vehicles that finished their route"),
+    "delay": (
+        "efficiency",
+        "s",
+        "mean over emitted vehicles of time in the network minus the free-flow time of the "
+        "distance driven",
+    ),
+    "stops_per_vehicle": (
+        "efficiency",
+        "stops/veh",
+        "moving-to-stopped (< 0.1 m/s) transitions per emitted vehicle",
+    ),
+    "mean_speed": ("efficiency", "m/s", "mean speed over all running vehicle-steps"),
+    "speed_variance": ("efficiency", "m²/s²", "speed variance over all running vehicle-steps"),
+    "llm_att": (
+        "LLMLight protocol",
+        "s",
+        "time on the signals' incoming lanes per entered vehicle, unfinished ones to now",
+    ),
+    "aql": (
+        "LLMLight protocol",
+        "veh",
+        "mean over decision points of waiting (< 0.1 m/s) vehicles on the signals' incoming lanes",
+    ),
+    "awt": (
+        "LLMLight protocol",
+        "s",
+        "mean over decision points of those waiting vehicles' mean current waiting time",
+    ),
+    "ttc_p10": (
+        "safety",
+        "s",
+        "10th percentile of rear-end time-to-collision over closing pairs and steps (cap 50)",
+    ),
+    "ttc_p25": ("safety", "s", "25th percentile of rear-end time-to-collision (cap 50)"),
+    "ttc_p50": ("safety", "s", "median rear-end time-to-collision (cap 50)"),
+    "ttc_samples": ("safety", "pair-steps", "closing follower-leader pairs counted for the TTC"),
+    "harsh_brakes": ("safety", "events", "onsets of braking harder than -3 m/s²"),
+    "harsh_brakes_per_km": (
+        "safety",
+        "1/veh-km",
+        "harsh-brake onsets per vehicle-kilometre driven",
+    ),
+    "red_light_violations": ("safety", "veh", "vehicles that entered a junction on red"),
+    "oscillation": (
+        "signals",
+        "1/decision",
+        "phase switches per decision over all signals, in [0, 1]",
+    ),
+    "vehicle_steps": ("run", "veh-steps", "running vehicles summed over steps"),
+    "compile_s": ("run", "s", "numba kernel compile, or load from its disk cache, before the run"),
+    "wall_time_s": ("run", "s", "wall-clock time of the simulation loop (controller included)"),
+    "vehicle_steps_per_s": ("run", "veh-steps/s", "simulation speed: vehicle-steps per wall s"),
+}
+
+_EPILOG = """\
+examples:
+  c2t simulate --scenario grid_3x4
+  c2t simulate --scenario jinan_1 --controller maxpressure --json jinan_mp.json
+  c2t simulate --scenario hangzhou_1 --yellow 3 --all-red 0      # CityFlow's benchmark timing
+  c2t simulate --scenario grid_4x4 --timing llmlight --phases 8 --seconds 1800
+  c2t simulate --roadnet roadnet.json --flow flow.json --controller random --seed 3
+  c2t scenarios
+  c2t generate --scenario grid_3x4 --out scenarios/
+
+Real datasets (jinan_1 ... newyork_16x3) are read from the folder named by C2T_DATA_DIR.
+Errors caused by bad input print "error: <message>" and exit with code 2.
+"""
+
+
+def _version() -> str:
+    from c2t_env import __version__
+
+    return __version__
+
+
+def build_parser() -> argparse.ArgumentParser:
+    """The ``c2t`` argument parser (all commands)."""
+    parser = argparse.ArgumentParser(
+        prog="c2t",
+        description=(
+            "C2T: a fast CityFlow-compatible traffic simulator with safety, stability and "
+            "comfort metrics, for traffic-signal control research."
+        ),
+        epilog=_EPILOG,
+        formatter_class=argparse.RawDescriptionHelpFormatter,
+    )
+    parser.add_argument("--version", action="version", version=f"c2t {_version()}")
+    commands = parser.add_subparsers(dest="command", metavar="COMMAND")
+
+    sim = commands.add_parser(
+        "simulate",
+        help="run a signal controller on a scenario and print the network metrics",
+        description=(
+            "Run a classic signal controller on a scenario and print every network metric "
+            "(efficiency, LLMLight protocol, safety, signals) with its unit and meaning, the "
+            "wall time of the simulation and its speed in vehicle-steps per second."
+        ),
+        epilog=(
+            "examples:\n"
+            "  c2t simulate --scenario grid_3x4 --controller maxpressure\n"
+            "  c2t simulate --scenario jinan_1 --yellow 3 --all-red 0 --json out.json\n"
+            "  c2t simulate --roadnet roadnet.json --flow flow.json --seconds 600 --quiet\n"
+        ),
+        formatter_class=argparse.RawDescriptionHelpFormatter,
+    )
+    source = sim.add_argument_group(
+        "scenario (give --scenario, or --roadnet with --flow)"
+    ).add_mutually_exclusive_group(required=True)
+    source.add_argument(
+        "--scenario",
+        metavar="NAME",
+        help="a built-in (grid_3x4, ...) or dataset (jinan_1, ...) name; see 'c2t scenarios'",
+    )
+    source.add_argument("--roadnet", metavar="R.json", help="a CityFlow roadnet file")
+    sim.add_argument("--flow", metavar="F.json", help="the CityFlow flow file for --roadnet")
+    sim.add_argument(
+        "--controller",
+        default="fixedtime",
+        metavar="NAME",
+        help="fixedtime (phases in turn), maxpressure or random (default: %(default)s)",
+    )
+    sim.add_argument(
+        "--seconds",
+        type=float,
+        default=3600.0,
+        help="simulated seconds to run (default: %(default)g)",
+    )
+    sim.add_argument(
+        "--seed",
+        type=int,
+        default=0,
+        help="seed of the engine's first-lane draws and of the random controller "
+        "(default: %(default)s)",
+    )
+    sim.add_argument(
+        "--dt", type=float, default=1.0, help="step length in s, 0.1 to 1 (default: %(default)g)"
+    )
+    timing = sim.add_argument_group(
+        "signal timing (--timing sets all three; an explicit --green/--yellow/--all-red wins)"
+    )
+    timing.add_argument(
+        "--timing",
+        choices=("paper", "llmlight"),
+        default="paper",
+        help="preset: paper = 30 s green, 3 s yellow, 2 s all-red; llmlight = 30 s, 5 s, 0 s "
+        "(default: %(default)s)",
+    )
+    timing.add_argument(
+        "--green", type=float, help="green time (s) between two decisions (paper: 30)"
+    )
+    timing.add_argument("--yellow", type=float, help="yellow time (s) on a phase change (paper: 3)")
+    timing.add_argument(
+        "--all-red", type=float, help="all-red time (s) after the yellow (paper: 2)"
+    )
+    sim.add_argument(
+        "--phases",
+        default="auto",
+        choices=("auto", "4", "8", "all"),
+        help="phases a controller picks from: auto = phases 1-4 of the datasets' 9-phase layout "
+        "(else all), 4, 8 = phases 1-8, all (default: %(default)s)",
+    )
+    sim.add_argument("--json", metavar="OUT.json", help="also write the metrics and settings here")
+    sim.add_argument(
+        "--quiet",
+        action="store_true",
+        help="no progress bar (it is also off when stderr is not a terminal)",
+    )
+    sim.set_defaults(handler=cmd_simulate)
+
+    scen = commands.add_parser(
+        "scenarios",
+        help="list the built-in and dataset scenarios",
+        description="List every scenario name with a description and whether it can be loaded "
+        "here (datasets need their files under C2T_DATA_DIR).",
+    )
+    scen.set_defaults(handler=cmd_scenarios)
+
+    gen = commands.add_parser(
+        "generate",
+        help="write a built-in scenario's CityFlow roadnet and flow JSON",
+        description="Write a built-in scenario as CityFlow JSON: DIR/roadnet_NAME.json and "
+        "DIR/NAME.json (readable by CityFlow and by 'c2t simulate --roadnet/--flow').",
+        epilog="example:\n  c2t generate --scenario grid_4x4_surge --out scenarios/\n",
+        formatter_class=argparse.RawDescriptionHelpFormatter,
+    )
+    gen.add_argument("--scenario", required=True, metavar="NAME", help="a built-in scenario name")
+    gen.add_argument("--out", required=True, metavar="DIR", help="folder to write (created)")
+    gen.add_argument(
+        "--seed", type=int, default=None, help="demand seed (default: the built-in's own, 0)"
+    )
+    gen.set_defaults(handler=cmd_generate)
+    return parser
+
+
+# ----------------------------------------------------------------------------------- simulate
+def _resolve_timing(args: argparse.Namespace):
+    """The run's SignalTiming: the preset, then the explicit options over it."""
+    from dataclasses import replace
+
+    from c2t_env.engine import timing_preset
+
+    timing = timing_preset(args.timing)
+    overrides = {
+        name: value
+        for name, value in (
+            ("green", args.green),
+            ("yellow", args.yellow),
+            ("all_red", args.all_red),
+        )
+        if value is not None
+    }
+    return replace(timing, **overrides) if overrides else timing
+
+
+def _resolve_scenario(args: argparse.Namespace):
+    from c2t_env.scenarios import get_scenario
+
+    if args.scenario is not None:
+        if args.flow is not None:
+            raise ConfigError("--flow goes with --roadnet, not with --scenario")
+        return get_scenario(args.scenario)
+    if args.flow is None:
+        raise ConfigError("--roadnet needs --flow (the CityFlow flow file)")
+    return get_scenario((args.roadnet, args.flow))
+
+
+def _plain(value: Any) -> Any:
+    """A NumPy scalar as the Python number it holds; anything else as it is."""
+    return value.item() if hasattr(value, "item") and not isinstance(value, str) else value
+
+
+def _json_safe(value: Any) -> Any:
+    """``value`` with NumPy scalars as Python numbers and NaN/inf as ``None`` (strict JSON)."""
+    if isinstance(value, dict):
+        return {key: _json_safe(item) for key, item in value.items()}
+    if isinstance(value, list | tuple):
+        return [_json_safe(item) for item in value]
+    value = _plain(value)
+    if isinstance(value, float) and not math.isfinite(value):
+        return None
+    return value
+
+
+def _format_value(value: Any) -> str:
+    if isinstance(value, bool):
+        return str(value)
+    if isinstance(value, int):
+        return f"{value:,}"
+    if isinstance(value, float):
+        if math.isnan(value):
+            return "NaN"
+        if value != 0 and abs(value) >= 1e5:
+            return f"{value:,.0f}"
+        return f"{value:.3f}" if abs(value) < 10 else f"{value:.2f}"
+    return str(value)
+
+
+def _console():
+    """A rich console on stdout; 120 columns when it is not a terminal (pipes, files, tests)."""
+    from rich.console import Console
+
+    return Console() if sys.stdout.isatty() else Console(width=120)
+
+
+def metrics_table(metrics: dict[str, Any], title: str, caption: str | None = None):
+    """A rich table of ``metrics``, grouped as :data:`METRIC_GROUPS`, with units and meanings."""
+    from rich.table import Table
+
+    table = Table(title=title, caption=caption, show_lines=False)
+    table.add_column("group", style="bold")
+    table.add_column("metric", no_wrap=True, style="cyan")
+    table.add_column("value", justify="right", no_wrap=True)
+    table.add_column("unit", no_wrap=True)
+    table.add_column("meaning")
+    groups = (*METRIC_GROUPS, "other")
+    for group in groups:
+        names = [name for name in metrics if METRIC_INFO.get(name, ("other", "", ""))[0] == group]
+        for i, name in enumerate(names):
+            _, unit, meaning = METRIC_INFO.get(name, ("other", "", ""))
+            table.add_row(
+                group if i == 0 else "", name, _format_value(metrics[name]), unit, meaning
+            )
+        if names and group != groups[-1]:
+            table.add_section()
+    return table
+
+
+def cmd_simulate(args: argparse.Namespace) -> int:
+    """``c2t simulate``: run a controller and print (and optionally save) the metrics."""
+    import json
+    import time
+    from pathlib import Path
+
+    from tqdm import tqdm
+
+    from c2t_env.controllers import make_controller, run_controller
+    from c2t_env.engine import Engine
+    from c2t_env.metrics import EpisodeRecorder, network_metrics
+
+    if not (args.seconds >= 0 and math.isfinite(args.seconds)):
+        raise ConfigError(f"--seconds must be a finite number >= 0, got {args.seconds}")
+    name = args.controller.lower()
+    controller = (
+        make_controller(name, seed=args.seed) if name == "random" else make_controller(name)
+    )
+    timing = _resolve_timing(args)
+    scenario = _resolve_scenario(args)
+    engine = Engine(scenario, seed=args.seed, timing=timing, dt=args.dt, phase_set=args.phases)
+    recorder = EpisodeRecorder(engine)
+    # Compile (or load from numba's disk cache) the kernels the run needs before timing it, so
+    # that wall_time_s is the simulation alone. Zero steps and a throwaway sample change nothing.
+    start = time.perf_counter()
+    engine.run_steps(0)
+    EpisodeRecorder(engine).sample()
+    compile_s = time.perf_counter() - start
+
+    show_bar = not args.quiet and sys.stderr.isatty()
+    with tqdm(
+        total=args.seconds,
+        unit="sim s",
+        desc=f"{scenario.name} {controller.name}",
+        disable=not show_bar,
+        file=sys.stderr,
+        leave=False,
+        bar_format="{l_bar}{bar}| {n:.0f}/{total:.0f} s [{elapsed}<{remaining}]",
+    ) as bar:
+        start = time.perf_counter()
+        run_controller(
+            engine, controller, args.seconds, on_decision=recorder.sample, progress=bar.update
+        )
+        wall = time.perf_counter() - start
+
+    metrics = {key: _plain(value) for key, value in network_metrics(engine, recorder).items()}
+    metrics["compile_s"] = compile_s
+    metrics["wall_time_s"] = wall
+    metrics["vehicle_steps_per_s"] = metrics["vehicle_steps"] / wall if wall > 0 else math.nan
+
+    settings = {
+        "c2t_version": _version(),
+        "scenario": scenario.name,
+        "roadnet": args.roadnet,
+        "flow": args.flow,
+        "controller": controller.name,
+        "seed": args.seed,
+        "dt": engine.dt,
+        "timing": {
+            "green": timing.green,
+            "yellow": timing.yellow,
+            "all_red": timing.all_red,
+        },
+        "phases": args.phases,
+        "seconds": args.seconds,
+        "signals": engine.n_signals,
+        "compile_s": compile_s,
+        "wall_time_s": wall,
+    }
+    caption = (
+        f"{engine.n_signals} signals, dt {engine.dt:g} s, seed {args.seed}, green "
+        f"{timing.green:g} s, yellow {timing.yellow:g} s, all-red {timing.all_red:g} s, "
+        f"phases {args.phases}; wall {wall:.2f} s"
+    )
+    title = f"{scenario.name} · {controller.name} · {args.seconds:g} s"
+    _console().print(metrics_table(metrics, title, caption))
+
+    if args.json is not None:
+        path = Path(args.json)
+        document = _json_safe({**settings, "metrics": metrics})
+        try:
+            if path.parent != Path():
+                path.parent.mkdir(parents=True, exist_ok=True)
+            path.write_text(json.dumps(document, indent=2, allow_nan=False) + "\n")
+        except OSError as exc:
+            raise ConfigError(f"--json: cannot write {path}: {exc.strerror or exc}") from None
+        print(f"wrote {path}", file=sys.stderr)
+    return 0
+
+
+# ----------------------------------------------------------------------------------- scenarios
+def cmd_scenarios(args: argparse.Namespace) -> int:
+    """``c2t scenarios``: a table of every scenario name."""
+    from rich.table import Table
+
+    from c2t_env.errors import DatasetNotFoundError
+    from c2t_env.scenarios import BUILTIN_SCENARIOS, DATASETS, dataset_files, list_scenarios
+
+    table = Table(title="C2T scenarios")
+    table.add_column("name", no_wrap=True, style="cyan")
+    table.add_column("description")
+    table.add_column("available", no_wrap=True)
+    for name, description in list_scenarios().items():
+        if name in BUILTIN_SCENARIOS:
+            available = True
+        elif name in DATASETS:
+            try:
+                dataset_files(name)
+                available = True
+            except DatasetNotFoundError:
+                available = False
+        else:
+            available = False
+        table.add_row(name, description, "yes" if available else "[red]no[/red]")
+    _console().print(table)
+    return 0
+
+
+# ----------------------------------------------------------------------------------- generate
+def cmd_generate(args: argparse.Namespace) -> int:
+    """``c2t generate``: write a built-in's CityFlow JSON."""
+    from c2t_env.scenarios import write_scenario
+
+    try:
+        paths = write_scenario(args.scenario, args.out, seed=args.seed)
+    except OSError as exc:
+        raise ConfigError(f"--out: cannot write into {args.out}: {exc.strerror or exc}") from None
+    for path in paths:
+        print(path)
+    return 0
+
+
+# ----------------------------------------------------------------------------------- entry
+def main(argv: list[str] | None = None) -> int:
+    """Run the ``c2t`` command line.
+
+    Args:
+        argv: The arguments (without the program name); ``sys.argv[1:]`` by default.
+
+    Returns:
+        The exit code: 0 on success, 2 for a user error (bad option, name or file).
+    """
+    parser = build_parser()
+    try:
+        args = parser.parse_args(argv)
+    except SystemExit as exc:  # --help, --version, or an argparse usage error
+        return exc.code if isinstance(exc.code, int) else EXIT_USAGE
+    if args.command is None:
+        parser.print_help()
+        return EXIT_USAGE
+    try:
+        return args.handler(args)
+    except C2TError as exc:
+        print(f"error: {exc}", file=sys.stderr)
+        return EXIT_USAGE
+    except KeyboardInterrupt:
+        print("interrupted", file=sys.stderr)
+        return 130
+
+
+if __name__ == "__main__":  # pragma: no cover
+    sys.exit(main())
