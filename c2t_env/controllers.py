@@ -130,12 +130,64 @@ def make_controller(name: str, **kwargs) -> Controller:
     return factory(**kwargs)
 
 
+class ControllerLoop:
+    """Runs a controller over an engine across several calls, keeping the decision times.
+
+    Args:
+        engine: The engine (reset it first for a new episode).
+        controller: The controller (reset here).
+        on_decision: Called as ``on_decision(engine, due)`` after every decision point, with
+            ``due`` the boolean mask of the signals that just decided (for sampling metrics and
+            intersection records).
+    """
+
+    def __init__(
+        self,
+        engine: Engine,
+        controller: Controller,
+        *,
+        on_decision: Callable[[Engine, np.ndarray], None] | None = None,
+    ) -> None:
+        self.engine = engine
+        self.controller = controller
+        self.on_decision = on_decision
+        timing = engine.timing
+        self._green_steps = round(timing.green / engine.dt)
+        self._change_steps = round(timing.change_time / engine.dt)
+        controller.reset(engine)
+        self._next_decision = np.full(engine.n_signals, engine.steps, dtype=np.int64)
+
+    def advance(self, seconds: float, progress: Callable[[float], None] | None = None) -> None:
+        """Run for ``seconds`` more, stepping the engine from one decision point to the next."""
+        if not seconds >= 0:
+            raise ConfigError(f"seconds must be >= 0, got {seconds}")
+        engine = self.engine
+        end_step = engine.steps + round(seconds / engine.dt)
+        next_decision = self._next_decision
+        while engine.steps < end_step:
+            now = engine.steps
+            due = next_decision <= now
+            if due.any():
+                wanted = np.asarray(self.controller.act(engine, due), dtype=np.int64)
+                switched = engine.set_phases(np.where(due, wanted, -1))
+                next_decision[due] = now + self._green_steps
+                if now > 0:  # at time 0 a request takes effect at once (no change interval)
+                    next_decision[due & switched] += self._change_steps
+                if self.on_decision is not None:
+                    self.on_decision(engine, due)
+            target = min(int(next_decision.min()), end_step) if engine.n_signals else end_step
+            n = max(target - now, 1)
+            engine.run_steps(n)
+            if progress is not None:
+                progress(n * engine.dt)
+
+
 def run_controller(
     engine: Engine,
     controller: Controller,
     seconds: float,
     *,
-    on_decision: Callable[[Engine], None] | None = None,
+    on_decision: Callable[[Engine, np.ndarray], None] | None = None,
     progress: Callable[[float], None] | None = None,
 ) -> None:
     """Run ``controller`` on ``engine`` for ``seconds`` from its current time.
@@ -146,33 +198,9 @@ def run_controller(
         engine: The engine (reset it first for a new episode).
         controller: The controller.
         seconds: Simulated seconds to run.
-        on_decision: Called after every decision point (for sampling metrics).
+        on_decision: Called as ``on_decision(engine, due)`` after every decision point, with
+            ``due`` the boolean mask of the signals that just decided (for sampling metrics and
+            intersection records).
         progress: Called with the simulated seconds advanced since the last call.
     """
-    if not seconds >= 0:
-        raise ConfigError(f"seconds must be >= 0, got {seconds}")
-    timing = engine.timing
-    dt = engine.dt
-    n_steps_total = round(seconds / dt)
-    end_step = engine.steps + n_steps_total
-    green_steps = round(timing.green / dt)
-    change_steps = round(timing.change_time / dt)
-    controller.reset(engine)
-    next_decision = np.full(engine.n_signals, engine.steps, dtype=np.int64)
-    while engine.steps < end_step:
-        now = engine.steps
-        due = next_decision <= now
-        if due.any():
-            wanted = np.asarray(controller.act(engine, due), dtype=np.int64)
-            request = np.where(due, wanted, -1)
-            switched = engine.set_phases(request)
-            next_decision[due] = now + green_steps
-            if now > 0:  # at time 0 a request takes effect at once (no change interval)
-                next_decision[due & switched] += change_steps
-            if on_decision is not None:
-                on_decision(engine)
-        target = min(int(next_decision.min()), end_step) if engine.n_signals else end_step
-        n = max(target - now, 1)
-        engine.run_steps(n)
-        if progress is not None:
-            progress(n * dt)
+    ControllerLoop(engine, controller, on_decision=on_decision).advance(seconds, progress)

@@ -490,6 +490,7 @@ class Engine:
             del self._veh_flow
             self._extend_schedule(horizon)
         self._dyn = self._new_dynamic(len(self._veh_flow))
+        self._stop_stats = None
         switched = np.zeros(len(self.signal_intersections), dtype=np.int8)
         kernels.request_phases(
             self._static,
@@ -528,6 +529,7 @@ class Engine:
         end = self.steps + n_steps
         if end > self._horizon_steps:
             self._extend_schedule(max(end, 2 * self._horizon_steps))
+        self._stop_stats = None
         kernels.simulate(self._static, self._dyn, n_steps)
 
     # ------------------------------------------------------------------ signals
@@ -642,15 +644,29 @@ class Engine:
 
     def lane_waiting_counts(self) -> np.ndarray:
         """Vehicles slower than 0.1 m/s on each lane, ``int32[n_lanes]``."""
-        out = np.zeros(self.network.n_lanes, dtype=np.int32)
-        kernels.lane_stopped_counts(self._static, self._dyn, out)
-        return out
+        return self.lane_stop_stats()[0].copy()
+
+    def lane_stop_stats(self) -> tuple[np.ndarray, np.ndarray]:
+        """Per lane: stopped vehicles (< 0.1 m/s) and the sum of their current waiting times (s).
+
+        Cached until the engine steps again.
+        """
+        return self._lane_snapshot()[:2]
+
+    def _lane_snapshot(self) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
+        # one kernel call for all per-lane read-outs: each call costs ~30 us of argument unboxing
+        if self._stop_stats is None:
+            n = self.network.n_lanes
+            stopped = np.zeros(n, dtype=np.int32)
+            wait = np.zeros(n)
+            front = np.zeros(n, dtype=np.int32)
+            kernels.lane_stop_stats(self._static, self._dyn, stopped, wait, front)
+            self._stop_stats = (stopped, wait, front)
+        return self._stop_stats
 
     def lane_front_vehicles(self) -> np.ndarray:
         """Index of the vehicle nearest each lane's end, or -1, ``int32[n_lanes]``."""
-        out = np.zeros(self.network.n_lanes, dtype=np.int32)
-        kernels.lane_front_vehicles(self._static, self._dyn, out)
-        return out
+        return self._lane_snapshot()[2].copy()
 
     def entry_buffer_counts(self) -> np.ndarray:
         """Vehicles waiting to enter each lane, ``int32[n_lanes]``."""
@@ -664,10 +680,18 @@ class Engine:
         got = kernels.gather_vehicles(self._static, self._dyn, veh, drv)
         return veh[:got], drv[:got]
 
-    def begin_interval(self) -> None:
-        """Zero the per-signal statistics of the current decision interval."""
-        self._dyn.signal_interval[:] = 0.0
-        self._dyn.signal_ttc_hist[:] = 0
+    def begin_interval(self, signals: np.ndarray | None = None) -> None:
+        """Zero the per-signal statistics of the current decision interval.
+
+        Args:
+            signals: Boolean mask or indices of the signals to reset (default: all).
+        """
+        if signals is None:
+            self._dyn.signal_interval[:] = 0.0
+            self._dyn.signal_ttc_hist[:] = 0
+        else:
+            self._dyn.signal_interval[signals] = 0.0
+            self._dyn.signal_ttc_hist[signals] = 0
 
     def oscillation_index(self) -> float:
         """Phase switches per decision over all signals since reset, in [0, 1]."""

@@ -53,6 +53,10 @@ class SignalLayout:
         roadlink_approach: Approach slot of each road link's start road at its signal, or -1.
         incoming_lanes: Lanes of roads that end at a signal, ``int32[...]``.
         outgoing_lanes: Lanes of roads that start at a signal, ``int32[...]``.
+        incoming_signal: Signal of each lane in ``incoming_lanes``.
+        outgoing_signal: Signal of each lane in ``outgoing_lanes``.
+        signal_lanes: The approach lanes of each signal, padded with 0, ``int64[n_signals, m]``.
+        signal_lanes_mask: Which entries of ``signal_lanes`` are real lanes.
     """
 
     approach_road: np.ndarray
@@ -65,6 +69,10 @@ class SignalLayout:
     roadlink_approach: np.ndarray
     incoming_lanes: np.ndarray
     outgoing_lanes: np.ndarray
+    incoming_signal: np.ndarray
+    outgoing_signal: np.ndarray
+    signal_lanes: np.ndarray
+    signal_lanes_mask: np.ndarray
 
     @classmethod
     def build(cls, network: Network, signal_intersections: np.ndarray) -> SignalLayout:
@@ -111,6 +119,17 @@ class SignalLayout:
                 roadlink_approach[rl] = hit[0] if len(hit) else -1
         lane_end_signal = inter_signal[network.road_end[network.lane_road]]
         lane_start_signal = inter_signal[network.road_start[network.lane_road]]
+        incoming = np.flatnonzero(lane_end_signal >= 0).astype(np.int32)
+        outgoing = np.flatnonzero(lane_start_signal >= 0).astype(np.int32)
+        per_signal = [
+            lanes[offsets[s * N_APPROACHES] : offsets[(s + 1) * N_APPROACHES]] for s in range(n_sig)
+        ]
+        width = max((len(g) for g in per_signal), default=1) or 1
+        signal_lanes = np.zeros((n_sig, width), dtype=np.int64)
+        signal_lanes_mask = np.zeros((n_sig, width), dtype=bool)
+        for s, g in enumerate(per_signal):
+            signal_lanes[s, : len(g)] = g
+            signal_lanes_mask[s, : len(g)] = True
         return cls(
             approach_road=approach_road,
             approach_lane_offsets=np.asarray(offsets, dtype=np.int32),
@@ -120,8 +139,12 @@ class SignalLayout:
             roadlink_out_offsets=np.asarray(out_off, dtype=np.int32),
             roadlink_out_lanes=np.asarray(out_lanes, dtype=np.int32),
             roadlink_approach=roadlink_approach,
-            incoming_lanes=np.flatnonzero(lane_end_signal >= 0).astype(np.int32),
-            outgoing_lanes=np.flatnonzero(lane_start_signal >= 0).astype(np.int32),
+            incoming_lanes=incoming,
+            outgoing_lanes=outgoing,
+            incoming_signal=lane_end_signal[incoming].astype(np.int64),
+            outgoing_signal=lane_start_signal[outgoing].astype(np.int64),
+            signal_lanes=signal_lanes,
+            signal_lanes_mask=signal_lanes_mask,
         )
 
     def approach_sums(self, lane_values: np.ndarray) -> np.ndarray:

@@ -36,6 +36,7 @@ import math
 
 import numpy as np
 
+from c2t_env.core.kernels import histogram_quantiles
 from c2t_env.core.state import (
     C_FINISHED,
     C_HARSH,
@@ -55,7 +56,7 @@ from c2t_env.core.state import (
     T_SPEED_SQ_SUM,
     T_SPEED_SUM,
 )
-from c2t_env.engine import STOP_SPEED, TTC_BIN_WIDTH, Engine
+from c2t_env.engine import TTC_BIN_WIDTH, Engine
 from c2t_env.layout import APPROACH_SIDES, N_APPROACHES, SignalLayout
 
 #: Cap of the TTC histogram (s): percentiles at or above it are reported as this value.
@@ -81,37 +82,28 @@ RECORD_DTYPE = np.dtype(
         ("near_speed", np.float64),  # speed of the vehicle nearest a stop line (m/s), NaN if none
         ("near_acc", np.float64),  # its acceleration (m/s^2)
         ("near_distance", np.float64),  # its distance to the stop line (m)
+        ("incoming", np.float64),  # vehicles on all incoming lanes now
+        ("outgoing", np.float64),  # vehicles on all outgoing lanes now
+        ("waiting_time", np.float64),  # sum of current waiting times on incoming lanes now (s)
     ]
 )
 
 
 def ttc_percentiles(hist: np.ndarray, quantiles: tuple[float, ...]) -> np.ndarray:
-    """Percentiles of a TTC histogram (bins of ``TTC_BIN_WIDTH`` s, last bin = overflow).
+    """Percentiles of TTC histograms (bins of ``TTC_BIN_WIDTH`` s, last bin = overflow).
 
     Args:
-        hist: ``int64[n_bins + 1]`` counts.
+        hist: ``int64[n_bins + 1]`` counts, or ``int64[n, n_bins + 1]`` for ``n`` histograms.
         quantiles: Quantiles in (0, 1).
 
     Returns:
-        ``float64[len(quantiles)]``: NaN where the histogram is empty; ``TTC_CAP`` where the
-        quantile falls in the overflow bin.
+        ``float64[len(quantiles)]`` (or ``[n, len(quantiles)]``): NaN where a histogram is empty;
+        ``TTC_CAP`` where the quantile falls in the overflow bin; linear inside a bin.
     """
-    total = int(hist.sum())
-    out = np.full(len(quantiles), np.nan)
-    if total == 0:
-        return out
-    cum = np.cumsum(hist)
-    n_bins = len(hist) - 1
-    for i, q in enumerate(quantiles):
-        target = q * total
-        b = int(np.searchsorted(cum, target, side="left"))
-        if b >= n_bins:
-            out[i] = min(TTC_CAP, n_bins * TTC_BIN_WIDTH)
-            continue
-        before = cum[b - 1] if b > 0 else 0
-        frac = (target - before) / hist[b] if hist[b] else 0.0
-        out[i] = (b + frac) * TTC_BIN_WIDTH
-    return out
+    h = np.ascontiguousarray(np.atleast_2d(hist), dtype=np.int64)
+    out = np.empty((h.shape[0], len(quantiles)))
+    histogram_quantiles(h, np.asarray(quantiles, dtype=np.float64), TTC_BIN_WIDTH, TTC_CAP, out)
+    return out[0] if np.ndim(hist) == 1 else out
 
 
 class EpisodeRecorder:
@@ -128,17 +120,19 @@ class EpisodeRecorder:
         self.queue_samples: list[float] = []
         self.wait_samples: list[float] = []
 
-    def sample(self, engine: Engine | None = None) -> None:
-        """Record the waiting vehicles on the signals' incoming lanes now."""
+    def sample(self, engine: Engine | None = None, due: np.ndarray | None = None) -> None:
+        """Record the waiting vehicles on the signals' incoming lanes now.
+
+        ``due`` (which signals decided) is accepted so that this method can be passed as
+        ``on_decision``; the sample covers the whole network either way.
+        """
         engine = engine or self.engine
-        veh, drv = engine.running_vehicles()
-        lanes = drv < engine.network.n_lanes
-        veh, drv = veh[lanes], drv[lanes]
-        dy = engine.state
-        waiting = self._incoming[drv] & (dy.veh_speed[veh] < STOP_SPEED)
-        self.queue_samples.append(float(waiting.sum()))
-        waits = dy.veh_wait[veh[waiting]]
-        self.wait_samples.append(float(waits.mean()) if len(waits) else 0.0)
+        stopped, wait = engine.lane_stop_stats()
+        n_waiting = int(stopped[self._incoming].sum())
+        self.queue_samples.append(float(n_waiting))
+        self.wait_samples.append(
+            float(wait[self._incoming].sum()) / n_waiting if n_waiting else 0.0
+        )
 
     @property
     def aql(self) -> float:
@@ -202,7 +196,10 @@ def network_metrics(engine: Engine, recorder: EpisodeRecorder | None = None) -> 
 
 
 def intersection_records(engine: Engine, layout: SignalLayout | None = None) -> np.ndarray:
-    """One :data:`RECORD_DTYPE` row per signal for the current decision interval."""
+    """One :data:`RECORD_DTYPE` row per signal for the current decision interval.
+
+    Pass the signals' ``layout`` when calling this often (it is derived from the network).
+    """
     layout = layout or SignalLayout.build(engine.network, engine.signal_intersections)
     dy = engine.state
     n_sig = engine.n_signals
@@ -213,44 +210,43 @@ def intersection_records(engine: Engine, layout: SignalLayout | None = None) -> 
     rec["elapsed"] = dy.signal_elapsed
     rec["changing"] = dy.signal_mode != 0
     counts = engine.lane_vehicle_counts()
+    stopped, wait = engine.lane_stop_stats()
     rec["vehicles"] = layout.approach_sums(counts)
-    rec["queue"] = layout.approach_sums(engine.lane_waiting_counts())
+    rec["queue"] = layout.approach_sums(stopped)
     pressure = layout.movement_pressure(counts)
     per_approach = np.zeros((n_sig, N_APPROACHES))
-    net = engine.network
     rl_signal = engine.static.roadlink_signal
     ok = (rl_signal >= 0) & (layout.roadlink_approach >= 0)
     np.add.at(per_approach, (rl_signal[ok], layout.roadlink_approach[ok]), pressure[ok])
     rec["pressure"] = per_approach
-    iv = dy.signal_interval
-    present = np.where(
-        iv[:, I_STEPS] > 0, iv[:, I_VEHICLE_STEPS] / np.maximum(iv[:, I_STEPS], 1), 0
+    rec["incoming"] = rec["vehicles"].sum(axis=1)
+    rec["outgoing"] = np.bincount(
+        layout.outgoing_signal, weights=counts[layout.outgoing_lanes], minlength=n_sig
     )
+    rec["waiting_time"] = np.bincount(
+        layout.incoming_signal, weights=wait[layout.incoming_lanes], minlength=n_sig
+    )
+    iv = dy.signal_interval
+    present = iv[:, I_VEHICLE_STEPS] / np.maximum(iv[:, I_STEPS], 1.0)
     rec["delay"] = np.where(present > 0, iv[:, I_DELAY] / np.maximum(present, 1e-12), 0.0)
     rec["throughput"] = iv[:, I_THROUGHPUT]
     rec["harsh_brakes"] = iv[:, I_HARSH]
     rec["red_light_risk"] = (iv[:, I_RED_RUNS] + iv[:, I_DILEMMA]) > 0
-    for s in range(n_sig):
-        rec["ttc_p10"][s], rec["ttc_p50"][s] = ttc_percentiles(dy.signal_ttc_hist[s], (0.1, 0.5))
+    pct = ttc_percentiles(dy.signal_ttc_hist, (0.1, 0.5))
+    rec["ttc_p10"] = pct[:, 0]
+    rec["ttc_p50"] = pct[:, 1]
     # the vehicle nearest a stop line, over each signal's approach lanes
-    front = engine.lane_front_vehicles()
-    rec["near_speed"] = np.nan
-    rec["near_acc"] = np.nan
-    rec["near_distance"] = np.nan
-    lane_len = net.lane_length
-    offsets = layout.approach_lane_offsets
-    for s in range(n_sig):
-        lanes = layout.approach_lanes[offsets[s * N_APPROACHES] : offsets[(s + 1) * N_APPROACHES]]
-        veh = front[lanes]
-        has = veh >= 0
-        if not has.any():
-            continue
-        dist = lane_len[lanes[has]] - dy.veh_dis[veh[has]]
-        j = int(np.argmin(dist))
-        v = veh[has][j]
-        rec["near_speed"][s] = dy.veh_speed[v]
-        rec["near_acc"][s] = dy.veh_acc[v]
-        rec["near_distance"][s] = dist[j]
+    front = engine.lane_front_vehicles()[layout.signal_lanes]
+    has = layout.signal_lanes_mask & (front >= 0)
+    safe = np.where(has, front, 0)
+    dist = np.where(has, engine.network.lane_length[layout.signal_lanes] - dy.veh_dis[safe], np.inf)
+    j = np.argmin(dist, axis=1)
+    rows = np.arange(n_sig)
+    v = safe[rows, j]
+    found = has[rows, j]
+    rec["near_speed"] = np.where(found, dy.veh_speed[v], np.nan)
+    rec["near_acc"] = np.where(found, dy.veh_acc[v], np.nan)
+    rec["near_distance"] = np.where(found, dist[rows, j], np.nan)
     return rec
 
 

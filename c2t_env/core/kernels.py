@@ -946,6 +946,63 @@ def emission_steps(interval, start_time, end_time, dt, n_steps):
 
 # ----------------------------------------------------------------------------- read-outs
 @_jit
+def histogram_quantiles(hist, quantiles, bin_width, cap, out):
+    """Quantiles of histograms ``int64[n, n_bins + 1]`` (last bin = overflow) into
+    ``out: float64[n, n_quantiles]``: linear inside a bin, ``cap`` in the overflow bin, NaN for an
+    empty histogram."""
+    n, width = hist.shape
+    n_bins = width - 1
+    for r in range(n):
+        total = 0
+        for b in range(width):
+            total += hist[r, b]
+        for i in range(quantiles.shape[0]):
+            if total == 0:
+                out[r, i] = np.nan
+                continue
+            target = quantiles[i] * total
+            cum = 0
+            b = 0
+            while b < width:
+                if cum + hist[r, b] >= target:
+                    break
+                cum += hist[r, b]
+                b += 1
+            if b >= n_bins:
+                out[r, i] = min(cap, n_bins * bin_width)
+            elif hist[r, b] > 0:
+                out[r, i] = (b + (target - cum) / hist[r, b]) * bin_width
+            else:
+                out[r, i] = b * bin_width
+
+
+@_jit
+def lane_stop_stats(st, dy, stopped_out, wait_out, front_out):
+    """Per lane: vehicles slower than ``stop_speed`` (``int32[n_lanes]``), the sum of their
+    current waiting times (``float64[n_lanes]``, s) and the front vehicle (``int32``, -1 if none).
+    """
+    ring = dy.ring
+    ring_offset = st.ring_offset
+    ring_capacity = st.ring_capacity
+    ring_head = dy.ring_head
+    ring_count = dy.ring_count
+    speed = dy.veh_speed
+    wait = dy.veh_wait
+    stop_speed = st.stop_speed
+    for d in range(st.n_lanes):
+        c = 0
+        w = 0.0
+        for k in range(ring_count[d]):
+            v = ring[ring_offset[d] + wrap(ring_head[d] + k, ring_capacity[d])]
+            if speed[v] < stop_speed:
+                c += 1
+                w += wait[v]
+        stopped_out[d] = c
+        wait_out[d] = w
+        front_out[d] = ring[ring_offset[d] + ring_head[d]] if ring_count[d] > 0 else -1
+
+
+@_jit
 def lane_stopped_counts(st, dy, out):
     """Vehicles slower than ``stop_speed`` on each lane, into ``out: int32[n_lanes]``."""
     ring = dy.ring

@@ -1,0 +1,207 @@
+"""Observation functions of the traffic env, in a registry selectable by name.
+
+An observation function is built once per env (it may precompute index arrays) and then maps the
+engine's current state to a ``float32[n_agents, dim]`` array. It declares its own ``Box`` space:
+every value it returns lies inside (values are scaled and clipped to the declared bounds).
+
+* ``pressure_queue`` (default): per agent, the one-hot of the current green phase, a flag for
+  "changing" (yellow/all-red), then per movement (road link, padded to the most movements of any
+  agent): incoming vehicles, stopped vehicles (queue), outgoing vehicles and the movement's
+  pressure, each as vehicles per lane divided by a lane's jam capacity (length / 7.5 m).
+* ``lane_counts``: the phase one-hot and changing flag, then vehicles per incoming lane (padded),
+  divided by the lane's jam capacity.
+
+Custom observations: subclass :class:`Observation` and register it with
+:func:`register_observation`, or pass the class itself as ``observation=`` to the env.
+"""
+
+from __future__ import annotations
+
+from collections.abc import Callable
+
+import numpy as np
+from gymnasium import spaces
+
+from c2t_env.engine import Engine
+from c2t_env.errors import ConfigError
+from c2t_env.layout import SignalLayout
+
+#: Metres of lane per vehicle in a standing queue (5 m car + 2.5 m gap): the jam density scale.
+JAM_SPACING = 7.5
+#: Scaled values are clipped to this bound; the ``Box`` spaces use it.
+OBS_BOUND = 10.0
+
+
+class Observation:
+    """Base class of observation functions.
+
+    Args:
+        engine: The env's engine (for sizes and geometry).
+        layout: The signals' approaches and movements.
+    """
+
+    name = "observation"
+
+    def __init__(self, engine: Engine, layout: SignalLayout) -> None:
+        self.engine = engine
+        self.layout = layout
+        self.max_phases = int(engine.n_green_phases.max()) if engine.n_signals else 1
+
+    @property
+    def dim(self) -> int:
+        """Length of one agent's observation vector."""
+        raise NotImplementedError
+
+    def space(self) -> spaces.Box:
+        """The ``Box`` every agent's observation lies in."""
+        return spaces.Box(-OBS_BOUND, OBS_BOUND, shape=(self.dim,), dtype=np.float32)
+
+    def __call__(self, engine: Engine) -> np.ndarray:
+        """Observations of all agents now, ``float32[n_agents, dim]``."""
+        raise NotImplementedError
+
+    def _phase_part(self, engine: Engine) -> np.ndarray:
+        n = engine.n_signals
+        part = np.zeros((n, self.max_phases + 1), dtype=np.float32)
+        part[np.arange(n), engine.state.signal_phase] = 1.0
+        part[:, -1] = engine.state.signal_mode != 0
+        return part
+
+
+def _padded_index(groups: list[np.ndarray], width: int) -> tuple[np.ndarray, np.ndarray]:
+    """An index matrix ``int64[n, width]`` (padding points at 0) and its validity mask."""
+    index = np.zeros((len(groups), width), dtype=np.int64)
+    mask = np.zeros((len(groups), width), dtype=bool)
+    for i, g in enumerate(groups):
+        index[i, : len(g)] = g
+        mask[i, : len(g)] = True
+    return index, mask
+
+
+class PressureQueue(Observation):
+    """Phase one-hot, changing flag, and per movement: incoming, queue, outgoing, pressure."""
+
+    name = "pressure_queue"
+
+    def __init__(self, engine: Engine, layout: SignalLayout) -> None:
+        super().__init__(engine, layout)
+        net = engine.network
+        groups = []
+        for s, inter in enumerate(engine.signal_intersections.tolist()):
+            del s
+            lo, hi = (
+                net.intersection_roadlink_offsets[inter],
+                net.intersection_roadlink_offsets[inter + 1],
+            )
+            groups.append(np.arange(lo, hi))
+        self.max_movements = max((len(g) for g in groups), default=1)
+        self._movement, self._mask = _padded_index(groups, self.max_movements)
+        capacity = np.maximum(net.lane_length / JAM_SPACING, 1.0)
+        n_in = np.diff(layout.roadlink_in_offsets)
+        n_out = np.diff(layout.roadlink_out_offsets)
+        self._in_scale = _segment_mean(
+            capacity[layout.roadlink_in_lanes], layout.roadlink_in_offsets, n_in
+        )
+        self._out_scale = _segment_mean(
+            capacity[layout.roadlink_out_lanes], layout.roadlink_out_offsets, n_out
+        )
+
+    @property
+    def dim(self) -> int:
+        return self.max_phases + 1 + 4 * self.max_movements
+
+    def __call__(self, engine: Engine) -> np.ndarray:
+        layout = self.layout
+        counts = engine.lane_vehicle_counts().astype(np.float64)
+        stopped = engine.lane_waiting_counts().astype(np.float64)
+        n_in = np.maximum(np.diff(layout.roadlink_in_offsets), 1)
+        n_out = np.maximum(np.diff(layout.roadlink_out_offsets), 1)
+        incoming = _segment_sum(counts[layout.roadlink_in_lanes], layout.roadlink_in_offsets) / n_in
+        queue = _segment_sum(stopped[layout.roadlink_in_lanes], layout.roadlink_in_offsets) / n_in
+        outgoing = (
+            _segment_sum(counts[layout.roadlink_out_lanes], layout.roadlink_out_offsets) / n_out
+        )
+        feats = np.stack(
+            [
+                incoming / self._in_scale,
+                queue / self._in_scale,
+                outgoing / self._out_scale,
+                incoming / self._in_scale - outgoing / self._out_scale,
+            ],
+            axis=1,
+        )
+        per_agent = feats[self._movement] * self._mask[..., None]
+        out = np.concatenate(
+            [self._phase_part(engine), per_agent.reshape(engine.n_signals, -1)], axis=1
+        )
+        return np.clip(out, -OBS_BOUND, OBS_BOUND).astype(np.float32)
+
+
+class LaneCounts(Observation):
+    """Phase one-hot, changing flag, and vehicles per incoming lane (scaled by jam capacity)."""
+
+    name = "lane_counts"
+
+    def __init__(self, engine: Engine, layout: SignalLayout) -> None:
+        super().__init__(engine, layout)
+        net = engine.network
+        offsets = layout.approach_lane_offsets
+        groups = [
+            layout.approach_lanes[offsets[s * 4] : offsets[(s + 1) * 4]]
+            for s in range(engine.n_signals)
+        ]
+        self.max_lanes = max((len(g) for g in groups), default=1)
+        self._lane, self._mask = _padded_index(groups, self.max_lanes)
+        self._scale = np.maximum(net.lane_length / JAM_SPACING, 1.0)
+
+    @property
+    def dim(self) -> int:
+        return self.max_phases + 1 + self.max_lanes
+
+    def __call__(self, engine: Engine) -> np.ndarray:
+        counts = engine.lane_vehicle_counts() / self._scale
+        lanes = counts[self._lane] * self._mask
+        out = np.concatenate([self._phase_part(engine), lanes], axis=1)
+        return np.clip(out, -OBS_BOUND, OBS_BOUND).astype(np.float32)
+
+
+def _segment_sum(values: np.ndarray, offsets: np.ndarray) -> np.ndarray:
+    csum = np.concatenate([[0.0], np.cumsum(values, dtype=np.float64)])
+    return csum[offsets[1:]] - csum[offsets[:-1]]
+
+
+def _segment_mean(values: np.ndarray, offsets: np.ndarray, n: np.ndarray) -> np.ndarray:
+    return np.maximum(_segment_sum(values, offsets) / np.maximum(n, 1), 1.0)
+
+
+OBSERVATIONS: dict[str, type[Observation]] = {
+    PressureQueue.name: PressureQueue,
+    LaneCounts.name: LaneCounts,
+}
+
+
+def register_observation(cls: type[Observation]) -> type[Observation]:
+    """Register an :class:`Observation` subclass under its ``name`` (usable as a decorator)."""
+    if not (isinstance(cls, type) and issubclass(cls, Observation)):
+        raise ConfigError(f"register_observation needs an Observation subclass, got {cls!r}")
+    OBSERVATIONS[cls.name] = cls
+    return cls
+
+
+def make_observation(
+    spec: str | type[Observation] | Callable[..., Observation], engine: Engine, layout: SignalLayout
+) -> Observation:
+    """Build the observation function named (or given by) ``spec``."""
+    if isinstance(spec, str):
+        try:
+            cls = OBSERVATIONS[spec]
+        except KeyError:
+            valid = ", ".join(sorted(OBSERVATIONS))
+            raise ConfigError(f"unknown observation {spec!r}; valid: {valid}") from None
+        return cls(engine, layout)
+    if callable(spec):
+        obs = spec(engine, layout)
+        if not isinstance(obs, Observation):
+            raise ConfigError("a custom observation must build an Observation instance")
+        return obs
+    raise ConfigError(f"observation must be a name or an Observation class, got {spec!r}")

@@ -1,0 +1,145 @@
+"""Frames of the network for ``render()`` and ``c2t render``: matplotlib's Agg backend.
+
+Each road is drawn as one line per lane, coloured by the lane's queue (stopped vehicles per jam
+capacity: green empty, red full); each signal is a disc coloured by its current green phase, with a
+yellow ring while it changes phase (yellow or all-red).
+"""
+
+from __future__ import annotations
+
+import numpy as np
+
+from c2t_env.engine import Engine
+from c2t_env.layout import SignalLayout
+
+JAM_SPACING = 7.5  # m of lane per stopped vehicle
+
+
+class Renderer:
+    """Draws frames of one engine's network.
+
+    Args:
+        engine: The engine whose network is drawn.
+        layout: Its signal layout.
+        size: Frame size in pixels (width, height).
+    """
+
+    def __init__(self, engine: Engine, layout: SignalLayout, size: tuple[int, int] = (800, 800)):
+        import matplotlib
+
+        matplotlib.use("Agg", force=False)
+        from matplotlib.collections import LineCollection
+        from matplotlib.figure import Figure
+
+        net = engine.network
+        self.engine = engine
+        self._fig = Figure(figsize=(size[0] / 100, size[1] / 100), dpi=100)
+        self._ax = self._fig.add_axes((0, 0, 1, 0.95))
+        self._ax.set_aspect("equal")
+        self._ax.axis("off")
+        segments = []
+        for lane in range(net.n_lanes):
+            r = int(net.lane_road[lane])
+            pts = net.road_points[net.road_point_offsets[r] : net.road_point_offsets[r + 1]]
+            d = pts[-1] - pts[0]
+            norm = float(np.hypot(*d)) or 1.0
+            right = np.array([d[1], -d[0]]) / norm  # lanes lie to the right of the centre line
+            offset = (net.lane_index[lane] + 0.5) * net.lane_width[lane]
+            segments.append(pts + right * offset)
+        self._capacity = np.maximum(net.lane_length / JAM_SPACING, 1.0)
+        self._lines = LineCollection(segments, linewidths=1.2, cmap="RdYlGn_r")
+        self._lines.set_clim(0.0, 1.0)
+        self._ax.add_collection(self._lines)
+        xy = net.intersection_xy[engine.signal_intersections]
+        self._signals = self._ax.scatter(
+            xy[:, 0],
+            xy[:, 1],
+            s=60,
+            c=np.zeros(len(xy)),
+            cmap="tab10",
+            vmin=0,
+            vmax=9,
+            edgecolors="none",
+            zorder=3,
+        )
+        self._ax.autoscale_view()
+        self._title = self._fig.suptitle("", fontsize=10)
+        self._window = None
+
+    def frame(self, engine: Engine | None = None) -> np.ndarray:
+        """The current state as ``uint8[H, W, 3]``."""
+        engine = engine or self.engine
+        from matplotlib.backends.backend_agg import FigureCanvasAgg
+
+        queue = engine.lane_waiting_counts() / self._capacity
+        self._lines.set_array(np.clip(queue, 0.0, 1.0))
+        self._signals.set_array(engine.state.signal_phase.astype(float))
+        changing = engine.state.signal_mode != 0
+        self._signals.set_edgecolors(np.where(changing[:, None], [[1, 0.8, 0, 1]], [[0, 0, 0, 0]]))
+        self._signals.set_linewidths(np.where(changing, 2.0, 0.0))
+        counts = engine.counts()
+        self._title.set_text(
+            f"{engine.scenario.name}  t = {engine.time:.0f} s  running {counts['running']}  "
+            f"finished {counts['finished']}  ATT {engine.average_travel_time():.1f} s"
+        )
+        canvas = FigureCanvasAgg(self._fig)
+        canvas.draw()
+        return np.asarray(canvas.buffer_rgba())[..., :3].copy()
+
+    def show(self, frame: np.ndarray) -> None:
+        """Show a frame in a window (needs an interactive matplotlib backend and a display)."""
+        import matplotlib.pyplot as plt
+
+        if self._window is None:
+            self._window = plt.figure()
+            self._image = self._window.gca().imshow(frame)
+            self._window.gca().axis("off")
+        else:
+            self._image.set_data(frame)
+        plt.pause(0.001)
+
+    def close(self) -> None:
+        """Close the window, if any."""
+        if self._window is not None:
+            import matplotlib.pyplot as plt
+
+            plt.close(self._window)
+            self._window = None
+
+
+def render_episode(
+    engine: Engine,
+    controller,
+    seconds: float,
+    out_path: str,
+    *,
+    every: float = 30.0,
+    fps: int = 4,
+    progress=None,
+) -> int:
+    """Run ``controller`` and write an animated GIF with a frame every ``every`` seconds.
+
+    Returns:
+        The number of frames written.
+    """
+    from PIL import Image
+
+    from c2t_env.controllers import ControllerLoop
+
+    layout = SignalLayout.build(engine.network, engine.signal_intersections)
+    renderer = Renderer(engine, layout)
+    frames = [renderer.frame(engine)]
+    done = 0.0
+    loop = ControllerLoop(engine, controller)
+    while done < seconds:
+        chunk = min(every, seconds - done)
+        loop.advance(chunk)
+        done += chunk
+        frames.append(renderer.frame(engine))
+        if progress is not None:
+            progress(chunk)
+    images = [Image.fromarray(f) for f in frames]
+    images[0].save(
+        out_path, save_all=True, append_images=images[1:], duration=int(1000 / fps), loop=0
+    )
+    return len(images)

@@ -1,0 +1,9 @@
+"""``traffic_v0``: PettingZoo-style module access, ``from c2t_env import traffic_v0``.
+
+``traffic_v0.parallel_env(...)`` is the native ParallelEnv, ``traffic_v0.env(...)`` the AEC form.
+See :mod:`c2t_env.env` for the options and the version history.
+"""
+
+from c2t_env.env import TrafficParallelEnv, env, parallel_env, raw_env
+
+__all__ = ["TrafficParallelEnv", "env", "parallel_env", "raw_env"]
