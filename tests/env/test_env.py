@@ -246,7 +246,7 @@ def test_invalid_options():
 
 def test_episode_metrics_and_parallel_round_trip():
     env = aec_to_parallel(parallel_to_aec(c2t_env.parallel_env("grid_3x4", horizon=300.0)))
-    obs, _ = env.reset(seed=0)
+    env.reset(seed=0)
     while env.agents:
         env.step({a: env.action_space(a).sample() for a in env.agents})
     metrics = env.unwrapped.episode_metrics()
