@@ -464,6 +464,9 @@ class Engine:
             signal_interval=np.zeros((n_sig, N_INTERVAL)),
             veh_merge_prev=np.full(n_vehicles, -1, dtype=np.int32),
             lane_merge_last=np.full(net.n_lanes, -1, dtype=np.int32),
+            lane_stopped=np.zeros(net.n_lanes, dtype=np.int32),
+            lane_wait=np.zeros(net.n_lanes),
+            lane_front=np.full(net.n_lanes, -1, dtype=np.int32),
             move_vehicle=np.zeros(max(n_vehicles, 1), dtype=np.int32),
             move_key=np.zeros(max(n_vehicles, 1)),
         )
@@ -490,7 +493,6 @@ class Engine:
             del self._veh_flow
             self._extend_schedule(horizon)
         self._dyn = self._new_dynamic(len(self._veh_flow))
-        self._stop_stats = None
         switched = np.zeros(len(self.signal_intersections), dtype=np.int8)
         kernels.request_phases(
             self._static,
@@ -529,7 +531,6 @@ class Engine:
         end = self.steps + n_steps
         if end > self._horizon_steps:
             self._extend_schedule(max(end, 2 * self._horizon_steps))
-        self._stop_stats = None
         kernels.simulate(self._static, self._dyn, n_steps)
 
     # ------------------------------------------------------------------ signals
@@ -649,24 +650,13 @@ class Engine:
     def lane_stop_stats(self) -> tuple[np.ndarray, np.ndarray]:
         """Per lane: stopped vehicles (< 0.1 m/s) and the sum of their current waiting times (s).
 
-        Cached until the engine steps again.
+        Refreshed by the kernel at the end of every step call (read-only views).
         """
-        return self._lane_snapshot()[:2]
-
-    def _lane_snapshot(self) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
-        # one kernel call for all per-lane read-outs: each call costs ~30 us of argument unboxing
-        if self._stop_stats is None:
-            n = self.network.n_lanes
-            stopped = np.zeros(n, dtype=np.int32)
-            wait = np.zeros(n)
-            front = np.zeros(n, dtype=np.int32)
-            kernels.lane_stop_stats(self._static, self._dyn, stopped, wait, front)
-            self._stop_stats = (stopped, wait, front)
-        return self._stop_stats
+        return self._dyn.lane_stopped, self._dyn.lane_wait
 
     def lane_front_vehicles(self) -> np.ndarray:
         """Index of the vehicle nearest each lane's end, or -1, ``int32[n_lanes]``."""
-        return self._lane_snapshot()[2].copy()
+        return self._dyn.lane_front.copy()
 
     def entry_buffer_counts(self) -> np.ndarray:
         """Vehicles waiting to enter each lane, ``int32[n_lanes]``."""

@@ -875,6 +875,32 @@ def move_vehicles(st, dy, now):
 
 
 @_jit
+def lane_stop_stats(st, dy, stopped_out, wait_out, front_out):
+    """Per lane: vehicles slower than ``stop_speed`` (``int32[n_lanes]``), the sum of their
+    current waiting times (``float64[n_lanes]``, s) and the front vehicle (``int32``, -1 if none).
+    """
+    ring = dy.ring
+    ring_offset = st.ring_offset
+    ring_capacity = st.ring_capacity
+    ring_head = dy.ring_head
+    ring_count = dy.ring_count
+    speed = dy.veh_speed
+    wait = dy.veh_wait
+    stop_speed = st.stop_speed
+    for d in range(st.n_lanes):
+        c = 0
+        w = 0.0
+        for k in range(ring_count[d]):
+            v = ring[ring_offset[d] + wrap(ring_head[d] + k, ring_capacity[d])]
+            if speed[v] < stop_speed:
+                c += 1
+                w += wait[v]
+        stopped_out[d] = c
+        wait_out[d] = w
+        front_out[d] = ring[ring_offset[d] + ring_head[d]] if ring_count[d] > 0 else -1
+
+
+@_jit
 def simulate(st, dy, n_steps):
     """Advance the network by ``n_steps`` steps of ``st.dt`` seconds, in place."""
     counters = dy.counters
@@ -889,6 +915,7 @@ def simulate(st, dy, n_steps):
         move_vehicles(st, dy, now)
         tick_signals(st, dy)
         counters[C_STEP] = step + 1
+    lane_stop_stats(st, dy, dy.lane_stopped, dy.lane_wait, dy.lane_front)
 
 
 # ----------------------------------------------------------------------------- emission schedule
@@ -974,61 +1001,6 @@ def histogram_quantiles(hist, quantiles, bin_width, cap, out):
                 out[r, i] = (b + (target - cum) / hist[r, b]) * bin_width
             else:
                 out[r, i] = b * bin_width
-
-
-@_jit
-def lane_stop_stats(st, dy, stopped_out, wait_out, front_out):
-    """Per lane: vehicles slower than ``stop_speed`` (``int32[n_lanes]``), the sum of their
-    current waiting times (``float64[n_lanes]``, s) and the front vehicle (``int32``, -1 if none).
-    """
-    ring = dy.ring
-    ring_offset = st.ring_offset
-    ring_capacity = st.ring_capacity
-    ring_head = dy.ring_head
-    ring_count = dy.ring_count
-    speed = dy.veh_speed
-    wait = dy.veh_wait
-    stop_speed = st.stop_speed
-    for d in range(st.n_lanes):
-        c = 0
-        w = 0.0
-        for k in range(ring_count[d]):
-            v = ring[ring_offset[d] + wrap(ring_head[d] + k, ring_capacity[d])]
-            if speed[v] < stop_speed:
-                c += 1
-                w += wait[v]
-        stopped_out[d] = c
-        wait_out[d] = w
-        front_out[d] = ring[ring_offset[d] + ring_head[d]] if ring_count[d] > 0 else -1
-
-
-@_jit
-def lane_stopped_counts(st, dy, out):
-    """Vehicles slower than ``stop_speed`` on each lane, into ``out: int32[n_lanes]``."""
-    ring = dy.ring
-    ring_offset = st.ring_offset
-    ring_capacity = st.ring_capacity
-    ring_head = dy.ring_head
-    ring_count = dy.ring_count
-    speed = dy.veh_speed
-    stop_speed = st.stop_speed
-    for d in range(st.n_lanes):
-        c = 0
-        for k in range(ring_count[d]):
-            if speed[ring[ring_offset[d] + wrap(ring_head[d] + k, ring_capacity[d])]] < stop_speed:
-                c += 1
-        out[d] = c
-
-
-@_jit
-def lane_front_vehicles(st, dy, out):
-    """The vehicle nearest the end of each lane, or -1, into ``out: int32[n_lanes]``."""
-    ring = dy.ring
-    ring_offset = st.ring_offset
-    ring_head = dy.ring_head
-    ring_count = dy.ring_count
-    for d in range(st.n_lanes):
-        out[d] = ring[ring_offset[d] + ring_head[d]] if ring_count[d] > 0 else -1
 
 
 @_jit

@@ -166,6 +166,10 @@ Dynamic = namedtuple(
         # merge order into each lane from its incoming lane links (rebuilt every step)
         "veh_merge_prev",  # int32[n_vehicles]: vehicle ahead in the merge into the same end lane
         "lane_merge_last",  # int32[n_lanes]: last vehicle of the merge into the lane, or -1
+        # per-lane read-outs refreshed at the end of every simulate() call: [n_lanes]
+        "lane_stopped",  # int32: vehicles slower than stop_speed
+        "lane_wait",  # float64: sum of their current waiting times (s)
+        "lane_front",  # int32: the vehicle nearest the lane's end, -1 if none
         # scratch for moves between drivables: [n_vehicles]
         "move_vehicle",
         "move_key",
