@@ -1,0 +1,4 @@
+# Ablation of C2T: no safety mask.
+defaults:
+  - c2t
+use_mask: false

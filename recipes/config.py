@@ -1,0 +1,118 @@
+"""Structured configs of the recipes, registered in Hydra's ConfigStore.
+
+Groups (each option also has a YAML file under ``conf/<group>/`` that names its schema):
+
+* ``env``: the scenario and the env's timing, observation and reward (:class:`EnvConfig`);
+* ``reward``: ``ext`` (the env reward only) or ``c2t`` and its ablations (:class:`RewardConfig`);
+* ``algo``: ``mappo`` (centralised critic) or ``ippo`` (decentralised) (:class:`AlgoConfig`);
+* ``experiment``: seeds, budget, evaluation, checkpoints (:class:`ExperimentConfig`);
+* ``logger``: ``csv`` or ``tensorboard`` (:class:`LoggerConfig`).
+
+Derived values (frames per batch rounded to whole episodes, minibatch counts) are computed in
+code and never written back into the config.
+"""
+
+from __future__ import annotations
+
+from dataclasses import dataclass, field
+from hydra.core.config_store import ConfigStore
+
+
+@dataclass
+class EnvConfig:
+    """The traffic env (``c2t_env.parallel_env`` options)."""
+
+    scenario: str = "grid_3x4"  # built-in or dataset name (jinan_1, ...), see `c2t scenarios`
+    delta_time: float = 30.0  # green seconds between two decisions of an agent
+    timing: str = "paper"  # yellow/all-red preset: paper (3 s + 2 s) or llmlight (5 s + 0 s)
+    decision: str = "fixed"  # fixed: all agents act every delta_time; phase_switch: paper protocol
+    horizon: float = 3600.0  # episode length (s)
+    dt: float = 1.0  # simulation step (s)
+    observation: str = "pressure_queue"  # observation function name
+    reward: str = (
+        "pressure"  # external reward r_ext: pressure, queue, waiting, delay, pressure_delay
+    )
+    action_mode: str = "phase"  # phase (choose the green phase) or keep_switch
+
+
+@dataclass
+class RewardConfig:
+    """How the TLC rewards are formed: the env's reward alone, or the C2T mix (paper eq. 7-8)."""
+
+    name: str = "ext"  # ext: env reward only; c2t: external + intrinsic + safety streams
+    scorer: str | None = None  # path of a trained scorer (c2t fit-scorer); required for c2t
+    ttc_min: float = 1.5  # safety mask: TTC P10 threshold tau_ttc (s)
+    a_max: float = 3.0  # safety mask: |a_near| threshold (m/s^2)
+    use_mask: bool = True  # ablation switch: apply the safety mask
+    use_intrinsic: bool = True  # ablation switch: add the intrinsic stream r_phi
+    kappa_unsafe: float = 1.0  # unsafe penalty kappa
+    schedule: str = "warmup"  # lambda(t): constant, warmup, warmup_decay, gated
+    lambda_max: float = 1.0  # schedule's largest lambda
+    warmup_frac: float = 0.2  # fraction of the frame budget to reach lambda_max
+    normalize: bool = True  # per-stream z-score normalisation
+    clip: float = 5.0  # soft clip c of normalised streams
+
+
+@dataclass
+class AlgoConfig:
+    """PPO with parameter sharing (paper section 5.3, LLMLight's settings)."""
+
+    name: str = "mappo"  # mappo or ippo
+    centralised_critic: bool = True  # MAPPO: the critic sees all agents' observations
+    lr: float = 1e-3  # Adam learning rate
+    replay_buffer: int = 12000  # transitions kept for minibatch sampling
+    sample_size: int = 3000  # env steps collected per iteration (rounded up to whole episodes)
+    hidden_size: int = 20  # width of the policy and critic MLPs
+    depth: int = 2  # hidden layers of the MLPs
+    clip_epsilon: float = 0.2  # PPO clip
+    batch_size: int = 128  # minibatch size
+    minibatches: int = 16  # minibatch updates per iteration
+    entropy_coef: float = 1e-3  # entropy bonus
+    gae_lambda: float = 0.95  # GAE lambda
+    gamma: float = 0.99  # discount
+    max_grad_norm: float = 1.0  # gradient clipping
+
+
+@dataclass
+class ExperimentConfig:
+    """Seeds, budget, evaluation and checkpoints."""
+
+    seed: int = 0  # seeds python, numpy, torch, the env and the collector
+    iterations: int = 20  # training iterations
+    eval_every: int = 5  # evaluate every N iterations (and at the end)
+    eval_seeds: list[int] = field(default_factory=lambda: [0])  # env seeds of the evaluation
+    eval_scenarios: list[str] = field(default_factory=list)  # extra scenarios (default: env's)
+    checkpoint_every: int = 5  # write a checkpoint every N iterations (0: never)
+    resume: bool = False  # continue from the last checkpoint in the output directory
+    out_dir: str = "."  # where logs, checkpoints and eval.json go (Hydra's run dir by default)
+    threads: int = 1  # torch CPU threads
+
+
+@dataclass
+class LoggerConfig:
+    """Where metrics go."""
+
+    name: str = "csv"  # csv (metrics.csv) or tensorboard
+    progress: bool = True  # a progress bar over iterations
+
+
+@dataclass
+class Config:
+    """The full config of ``python -m recipes.mappo``."""
+
+    env: EnvConfig = field(default_factory=EnvConfig)
+    reward: RewardConfig = field(default_factory=RewardConfig)
+    algo: AlgoConfig = field(default_factory=AlgoConfig)
+    experiment: ExperimentConfig = field(default_factory=ExperimentConfig)
+    logger: LoggerConfig = field(default_factory=LoggerConfig)
+
+
+def register_configs() -> None:
+    """Register the schemas (``base_<group>``) that the YAML options under ``conf/`` extend."""
+    cs = ConfigStore.instance()
+    cs.store(name="base_config", node=Config)
+    cs.store(group="env", name="base_env", node=EnvConfig)
+    cs.store(group="reward", name="base_reward", node=RewardConfig)
+    cs.store(group="algo", name="base_algo", node=AlgoConfig)
+    cs.store(group="experiment", name="base_experiment", node=ExperimentConfig)
+    cs.store(group="logger", name="base_logger", node=LoggerConfig)
