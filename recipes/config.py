@@ -15,6 +15,7 @@ code and never written back into the config.
 from __future__ import annotations
 
 from dataclasses import dataclass, field
+
 from hydra.core.config_store import ConfigStore
 
 

@@ -75,9 +75,10 @@ def make_reward_wrapper(par_env, reward_cfg: RewardConfig | DictConfig, total_fr
         raise RecipeError(f"reward.name must be 'ext' or 'c2t', got {reward_cfg.name!r}")
     if not reward_cfg.scorer:
         raise RecipeError("reward=c2t needs reward.scorer=<path of a scorer from c2t fit-scorer>")
-    from c2t_reward.scorer import Scorer
-    from c2t_reward.schedules import make_schedule
     from c2t_reward.wrapper import C2TReward, SafetyMask
+
+    from c2t_reward.schedules import make_schedule
+    from c2t_reward.scorer import Scorer
 
     scorer = Scorer.load(reward_cfg.scorer)
     schedule = make_schedule(
@@ -313,21 +314,21 @@ class TrainResult:
 def seed_everything(seed: int) -> None:
     """Seed python, numpy and torch."""
     random.seed(seed)
-    np.random.seed(seed)
+    np.random.seed(seed)  # noqa: NPY002 - third-party code may draw from the global generator
     torch.manual_seed(seed)
 
 
 def _rng_state() -> dict:
     return {
         "python": random.getstate(),
-        "numpy": np.random.get_state(),
+        "numpy": np.random.get_state(),  # noqa: NPY002 - the global generator is seeded too
         "torch": torch.get_rng_state(),
     }
 
 
 def _set_rng_state(state: dict) -> None:
     random.setstate(state["python"])
-    np.random.set_state(state["numpy"])
+    np.random.set_state(state["numpy"])  # noqa: NPY002 - restores the global generator
     torch.set_rng_state(state["torch"])
 
 
@@ -441,7 +442,7 @@ def train(cfg: DictConfig, out_dir: str | Path | None = None) -> TrainResult:
             torch.nn.utils.clip_grad_norm_(loss_module.parameters(), algo.max_grad_norm)
             optimizer.step()
             for k in sums:
-                if k in loss_vals.keys():
+                if k in loss_vals.keys():  # noqa: SIM118 - a TensorDict, not a dict
                     sums[k] += float(loss_vals[k].detach().mean())
         collector.update_policy_weights_()
         done = batch["next", "done"].reshape(-1)
