@@ -41,7 +41,8 @@ from recipes.config import AlgoConfig, EnvConfig, RewardConfig, register_configs
 GROUP = "tls"  # TorchRL groups agents tls_0..tls_{n-1} into one group "tls"
 EVAL_KEYS = ("att", "aql", "awt", "ttc_p10", "ttc_p25", "harsh_brakes_per_km", "oscillation")
 
-warnings.filterwarnings("ignore", message=".*pettingzoo.*version.*", category=UserWarning)
+# torchrl says it was tested with pettingzoo 1.24.3; harmless with 1.27 (STACK.md)
+warnings.filterwarnings("ignore", message="PettingZoo in TorchRL is tested", category=UserWarning)
 
 
 class RecipeError(ValueError):
@@ -187,6 +188,7 @@ def make_loss(policy, critic, env, algo: AlgoConfig | DictConfig):
         clip_epsilon=algo.clip_epsilon,
         entropy_coeff=algo.entropy_coef,
         normalize_advantage=True,  # advantages are z-scored per minibatch (stable with raw r_ext)
+        normalize_advantage_exclude_dims=(-2,),  # ... separately for each agent
     )
     loss.set_keys(
         reward=env.reward_key,

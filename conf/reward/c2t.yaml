@@ -2,7 +2,7 @@
 defaults:
   - base_reward
 name: c2t
-scorer: ???         # path of a scorer trained with `c2t fit-scorer` (required)
+scorer: null        # required: path of a scorer trained with `c2t fit-scorer`
 ttc_min: 1.5        # mask: TTC P10 >= ttc_min (s)
 a_max: 3.0          # mask: |a_near| <= a_max (m/s^2)
 kappa_unsafe: 1.0   # unsafe penalty
