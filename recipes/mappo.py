@@ -76,10 +76,9 @@ def make_reward_wrapper(par_env, reward_cfg: RewardConfig | DictConfig, total_fr
         raise RecipeError(f"reward.name must be 'ext' or 'c2t', got {reward_cfg.name!r}")
     if not reward_cfg.scorer:
         raise RecipeError("reward=c2t needs reward.scorer=<path of a scorer from c2t fit-scorer>")
-    from c2t_reward.wrapper import C2TReward, SafetyMask
-
     from c2t_reward.schedules import make_schedule
     from c2t_reward.scorer import Scorer
+    from c2t_reward.wrapper import C2TReward, SafetyMask
 
     scorer = Scorer.load(reward_cfg.scorer)
     schedule = make_schedule(
