@@ -43,6 +43,8 @@ from c2t_env.scenarios.network import (
     TURN_LEFT,
     TURN_RIGHT,
     V_LENGTH,
+    V_MAX_SPEED,
+    V_USUAL_NEG_ACC,
     Network,
     Scenario,
 )
@@ -269,6 +271,7 @@ class Engine:
         self._drv = {
             "drv_length": drv_length,
             "drv_max_speed": drv_max_speed,
+            "drv_inv_max_speed": 1.0 / drv_max_speed,
             "drv_owner": drv_owner,
             "drv_incoming": drv_incoming,
             "ring_offset": ring_offset,
@@ -391,11 +394,8 @@ class Engine:
         first_lane = np.empty(len(veh_flow), dtype=np.int32)
         if n_old:
             first_lane[:n_old] = self._veh_first_lane
-        # one generator per chunk, keyed by the seed and the chunk's first vehicle: the choice of
-        # a vehicle's lane never depends on how far ahead the schedule was laid out
-        rng = np.random.default_rng([self._seed, n_old])
         routes = self._flow_route[veh_flow[n_old:]]
-        draws = rng.random(len(routes))
+        draws = _lane_draws(self._seed, n_old, len(veh_flow))
         for j, (rid, u) in enumerate(zip(routes.tolist(), draws.tolist(), strict=True)):
             cands = self._route_first_lanes[rid]
             first_lane[n_old + j] = cands[int(u * len(cands))] if len(cands) > 1 else cands[0]
@@ -403,6 +403,8 @@ class Engine:
         self._veh_step = veh_step
         self._veh_first_lane = first_lane
         self._horizon_steps = n_steps
+        params = np.ascontiguousarray(self.flows.vehicle[veh_flow], dtype=np.float64)
+        vmax = params[:, V_MAX_SPEED]
         self._static = Static(
             dt=self.dt,
             n_lanes=self.network.n_lanes,
@@ -418,7 +420,9 @@ class Engine:
             veh_route=self._flow_route[veh_flow],
             veh_first_lane=first_lane,
             veh_emit_step=veh_step,
-            veh_params=np.ascontiguousarray(self.flows.vehicle[veh_flow], dtype=np.float64),
+            veh_params=params,
+            veh_approach=vmax * vmax / params[:, V_USUAL_NEG_ACC] / 2.0 + vmax * self.dt * 2.0,
+            veh_inv_max_speed=1.0 / vmax,
         )
         if hasattr(self, "_dyn") and n_old:
             self._dyn = self._grow_dynamic(self._dyn, len(veh_flow))
@@ -693,6 +697,21 @@ class Engine:
             f"Engine({self.scenario.name!r}, signals={self.n_signals}, lanes="
             f"{self.network.n_lanes}, vehicles={len(self._veh_flow)}, t={self.time:g} s)"
         )
+
+
+_DRAW_BLOCK = 4096
+
+
+def _lane_draws(seed: int, start: int, stop: int) -> np.ndarray:
+    """Uniform draws for vehicles ``start..stop-1``: vehicle ``i`` always gets the same draw for a
+    seed, however far ahead the schedule is laid out (one generator per block of vehicles)."""
+    out = np.empty(stop - start)
+    for block in range(start // _DRAW_BLOCK, (stop - 1) // _DRAW_BLOCK + 1 if stop > start else 0):
+        lo = block * _DRAW_BLOCK
+        values = np.random.default_rng([seed, block]).random(_DRAW_BLOCK)
+        a, b = max(lo, start), min(lo + _DRAW_BLOCK, stop)
+        out[a - start : b - start] = values[a - lo : b - lo]
+    return out
 
 
 def expected_steps(seconds: float, dt: float) -> int:

@@ -129,12 +129,12 @@ def car_follow_speed(
 @_inline
 def stop_before_speed(speed, usual_pos, usual_neg, max_neg, distance, dt):
     """CityFlow's speed for stopping before a line ``distance`` metres ahead."""
-    if speed <= 0.0:
-        return 0.0
     nxt = speed + usual_pos * dt
     brake_after_accel = (speed + nxt) * dt / 2.0 + nxt * nxt / usual_neg / 2.0
     if brake_after_accel < distance:
-        return nxt
+        return nxt  # far enough: may still accelerate (also from standstill)
+    if speed <= 0.0:
+        return 0.0
     take = 2.0 * distance / (speed + EPS) / dt
     if take >= 1.0:
         return speed - speed / int(take)
@@ -360,7 +360,6 @@ def order_merges(st, dy):
     Writes ``veh_merge_prev`` (the vehicle just ahead in the merge, -1 for the first or for a
     vehicle in no merge) and ``lane_merge_last`` (the last vehicle of each merge, -1 if none).
     """
-    dt = st.dt
     n_lanes = st.n_lanes
     length = st.drv_length
     in_off = st.lane_in_offsets
@@ -368,7 +367,6 @@ def order_merges(st, dy):
     link_start = st.link_start_lane
     link_rl = st.link_roadlink
     prio = st.link_priority
-    params = st.veh_params
     ring = dy.ring
     ring_offset = st.ring_offset
     ring_capacity = st.ring_capacity
@@ -379,6 +377,7 @@ def order_merges(st, dy):
     light = dy.roadlink_light
     merge_prev = dy.veh_merge_prev
     merge_last = dy.lane_merge_last
+    veh_approach = st.veh_approach
     pos = np.zeros(MAX_MERGE_LINKS, dtype=np.int64)
     count = np.zeros(MAX_MERGE_LINKS, dtype=np.int64)
     extra = np.zeros(MAX_MERGE_LINKS, dtype=np.int64)
@@ -401,12 +400,9 @@ def order_merges(st, dy):
             start = link_start[link]
             if ring_count[start] > 0 and light[link_rl[link]] != RED:
                 f = ring[ring_offset[start] + ring_head[start]]
-                if next_link[f] == link:
-                    vmax = params[f, V_MAX_SPEED]
-                    approach = vmax * vmax / params[f, V_USUAL_NEG_ACC] / 2.0 + vmax * dt * 2.0
-                    if length[start] - dis[f] <= approach:
-                        extra[j] = f
-                        count[j] += 1
+                if next_link[f] == link and length[start] - dis[f] <= veh_approach[f]:
+                    extra[j] = f
+                    count[j] += 1
             total += count[j]
         if total == 0:
             merge_last[lane] = -1
@@ -485,6 +481,7 @@ def decide_speeds(st, dy):
     counters = dy.counters
     n_bins = ttc_hist.shape[0] - 1
     inv_bin = 1.0 / st.ttc_bin_width
+    veh_approach = st.veh_approach
 
     for d in range(length.shape[0]):
         n = ring_count[d]
@@ -520,7 +517,7 @@ def decide_speeds(st, dy):
                 gap = dis[leader] - params[leader, V_LENGTH] - dis[v]
             if leader < 0 and k == 0:
                 # search ahead along the path, as CityFlow does for a drivable's front vehicle
-                horizon = vmax * vmax / params[v, V_USUAL_NEG_ACC] / 2.0 + vmax * dt * 2.0
+                horizon = veh_approach[v]
                 cur = d
                 rpos = route_pos_of[v]
                 dist = d_len - dis[v]
@@ -622,8 +619,7 @@ def decide_speeds(st, dy):
                 link = next_link_of[v]
                 if link >= 0:
                     distance = d_len - dis[v]
-                    approach = vmax * vmax / params[v, V_USUAL_NEG_ACC] / 2.0 + vmax * dt * 2.0
-                    if distance <= approach:
+                    if distance <= veh_approach[v]:
                         lt = light[link_rl[link]]
                         blocked = lt != GREEN
                         if not blocked:
@@ -673,7 +669,6 @@ def move_vehicles(st, dy, now):
     harsh_brake = st.harsh_brake
     stop_speed = st.stop_speed
     length = st.drv_length
-    drv_max_speed = st.drv_max_speed
     owner_of = st.drv_owner
     incoming_of = st.drv_incoming
     ring = dy.ring
@@ -713,6 +708,8 @@ def move_vehicles(st, dy, now):
     totals = dy.totals
     move_vehicle = dy.move_vehicle
     move_key = dy.move_key
+    inv_vmax = st.veh_inv_max_speed
+    inv_drv = st.drv_inv_max_speed
 
     n_moves = 0
     speed_sum = 0.0
@@ -725,6 +722,7 @@ def move_vehicles(st, dy, now):
         d_len = length[d]
         owner = owner_of[d]
         incoming = incoming_of[d]
+        inv_drv_max = inv_drv[d]
         base = ring_offset[d]
         cap = ring_capacity[d]
         head = ring_head[d]
@@ -769,9 +767,10 @@ def move_vehicles(st, dy, now):
                 flags |= FLAG_MOVED
                 wait[v] = 0.0
             flags_of[v] = flags
-            v_free = min(params[v, V_MAX_SPEED], drv_max_speed[d])
+            # 1 / min(vehicle limit, lane limit)
+            inv_free = max(inv_vmax[v], inv_drv_max)
             distance_of[v] += delta
-            free_time[v] += delta / v_free
+            free_time[v] += delta * inv_free
             if incoming:
                 incoming_time[v] += dt
             acc_of[v] = acc
@@ -781,7 +780,7 @@ def move_vehicles(st, dy, now):
             speed_sq_sum += vn * vn
             distance_sum += delta
             if owner >= 0:
-                sig_iv[owner, I_DELAY] += dt - delta / v_free
+                sig_iv[owner, I_DELAY] += dt - delta * inv_free
                 sig_iv[owner, I_VEHICLE_STEPS] += 1.0
                 sig_iv[owner, I_SPEED_SUM] += vn
             leader_stays = new_dis <= d_len

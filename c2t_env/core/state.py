@@ -82,6 +82,7 @@ Static = namedtuple(
         # drivables (lanes then lane links): float64/int32[n_drivables]
         "drv_length",
         "drv_max_speed",
+        "drv_inv_max_speed",  # 1 / speed limit
         "drv_owner",  # signal index whose statistics this drivable feeds, or -1
         "drv_incoming",  # 1 if a lane of a road that ends at a signal (or a lane link of a signal)
         "ring_offset",
@@ -117,6 +118,8 @@ Static = namedtuple(
         "veh_first_lane",
         "veh_emit_step",  # int64, non-decreasing
         "veh_params",  # float64[n_vehicles, 9], columns network.VEHICLE_FIELDS
+        "veh_approach",  # float64: junction-approach / leader-search distance (m), see kernels
+        "veh_inv_max_speed",  # float64: 1 / maxSpeed
     ],
 )
 

@@ -1,0 +1,948 @@
+"""A slow, plainly written pure-Python twin of the numba core (tests only).
+
+Two parts:
+
+* CityFlow's scalar rules, written straight from ``REFERENCE.md`` section 1 and CityFlow's
+  ``Vehicle::getNoCollisionSpeed``, ``getCarFollowSpeed``, ``getStopBeforeSpeed`` and
+  ``Flow::nextStep``, for the scalar tests of ``test_kernels.py``;
+* :class:`ReferenceSim`, a whole simulator with the same step semantics as
+  ``c2t_env.core.kernels.simulate`` (emission, entry, merge order, synchronous speed decision,
+  trapezoid movement with transfers and clamps, signals), written from the kernels' documented
+  semantics with Python lists per drivable and one object per vehicle. It builds its own router
+  (CityFlow's closest-lane rule), emission schedule and signal lights from the scenario; the only
+  thing it takes from the engine is the randomness the engine drew (each vehicle's first lane).
+
+Nothing here is fast; it is meant for a few hundred vehicles and a few hundred steps.
+"""
+
+from __future__ import annotations
+
+import math
+from collections import deque
+from dataclasses import dataclass, field
+
+import numpy as np
+
+from c2t_env.scenarios.loader import parse_flows, parse_roadnet
+from c2t_env.scenarios.network import (
+    GO_STRAIGHT,
+    TURN_LEFT,
+    V_HEADWAY,
+    V_LENGTH,
+    V_MAX_NEG_ACC,
+    V_MAX_POS_ACC,
+    V_MAX_SPEED,
+    V_MIN_GAP,
+    V_USUAL_NEG_ACC,
+    V_USUAL_POS_ACC,
+    Scenario,
+)
+from c2t_env.scenarios.synthetic import DEFAULT_VEHICLE, grid_roadnet, poisson_demand
+
+PENDING, WAITING, RUNNING, FINISHED = 0, 1, 2, 3
+RED, GREEN, YELLOW = 0, 1, 2
+MODE_GREEN, MODE_YELLOW, MODE_ALL_RED = 0, 1, 2
+EPS = 1e-8  # CityFlow's eps in getStopBeforeSpeed
+
+# An earlier kernel returned 0 from the stop-before rule for a standing vehicle before CityFlow's
+# "can I accelerate and still stop" check; the kernel now follows CityFlow. ``True`` replays the
+# old rule (kept so that a test can show the twin tells the two apart).
+KERNEL_STANDING_STAYS = False
+
+
+# --------------------------------------------------------------------------- scalar CityFlow rules
+def no_collision_speed(v_lead, dec_lead, v_follow, dec_follow, gap, dt, target_gap):
+    """CityFlow's getNoCollisionSpeed."""
+    c = v_follow * dt / 2 + target_gap - 0.5 * v_lead * v_lead / dec_lead - gap
+    a = 0.5 / dec_follow
+    b = 0.5 * dt
+    if b * b < 4 * a * c:
+        return -100.0
+    v1 = 0.5 / a * (math.sqrt(b * b - 4 * a * c) - b)
+    v2 = 2 * v_lead - dec_lead * dt + 2 * (gap - target_gap) / dt
+    return min(v1, v2)
+
+
+def car_follow_speed(
+    speed, max_neg, usual_neg, min_gap, headway, lead_speed, lead_max_neg, lead_usual_neg, gap, dt
+):
+    """CityFlow's getCarFollowSpeed: items 2-4 of REFERENCE.md section 1."""
+    v = no_collision_speed(lead_speed, lead_max_neg, speed, max_neg, gap, dt, 0.0)
+    v = min(v, no_collision_speed(lead_speed, lead_usual_neg, speed, usual_neg, gap, dt, min_gap))
+    d = max(0.0, speed - lead_speed)
+    return min(v, (gap + (lead_speed + d / 2) * dt - speed * dt / 2) / (headway + dt / 2))
+
+
+def stop_before_speed(speed, usual_pos, usual_neg, distance, dt):
+    """CityFlow's getStopBeforeSpeed (``-inf`` where C++ divides by a zero ``takeInterval``)."""
+    nxt = speed + usual_pos * dt
+    if (speed + nxt) * dt / 2 + nxt * nxt / (2 * usual_neg) < distance:
+        return nxt
+    t = 2 * distance / (speed + EPS) / dt
+    if t >= 1:
+        return speed - speed / int(t)
+    if t == 0:
+        return -math.inf if speed > 0 else math.nan
+    return speed - speed / t
+
+
+def kernel_stop_before_speed(speed, usual_pos, usual_neg, max_neg, distance, dt):
+    """The rule as the kernel applies it (see ``KERNEL_STANDING_STAYS``), before the floor."""
+    if KERNEL_STANDING_STAYS and speed <= 0.0:
+        return 0.0
+    v = stop_before_speed(speed, usual_pos, usual_neg, distance, dt)
+    # the kernel returns a finite value far below the floor where CityFlow gets -inf
+    return -speed / dt - max_neg if v == -math.inf else v
+
+
+def flow_emissions(interval, start_time, end_time, dt, n_steps):
+    """Steps at which one CityFlow flow emits, replaying ``Flow::nextStep`` step by step."""
+    steps = []
+    now_time = interval
+    current_time = 0.0
+    for step in range(n_steps):
+        if end_time != -1 and current_time > end_time:
+            break
+        if current_time >= start_time:
+            while now_time >= interval:
+                steps.append(step)
+                now_time -= interval
+            now_time += dt
+        current_time += dt
+    return steps
+
+
+def emission_schedule(flows, dt, n_steps):
+    """``[(step, flow), ...]`` of every emission, ordered by step, then flow."""
+    out = []
+    for f in range(flows.n_flows):
+        for step in flow_emissions(
+            float(flows.interval[f]),
+            float(flows.start_time[f]),
+            float(flows.end_time[f]),
+            dt,
+            n_steps,
+        ):
+            out.append((step, f))
+    out.sort()
+    return out
+
+
+# --------------------------------------------------------------------------- the whole simulator
+@dataclass(eq=False)
+class Vehicle:
+    """One vehicle of the twin, with the same per-vehicle state as ``core.state.Dynamic``."""
+
+    index: int
+    flow: int
+    route: tuple[int, ...]
+    first_lane: int
+    emit_step: int
+    length: float
+    max_pos_acc: float
+    max_neg_acc: float
+    usual_pos_acc: float
+    usual_neg_acc: float
+    min_gap: float
+    max_speed: float
+    headway: float
+    state: int = PENDING
+    drivable: int = -1
+    route_pos: int = 0
+    next_link: int = -1  # on a lane: the lane link taken next (-1: the route ends here)
+    dis: float = 0.0
+    speed: float = 0.0
+    acc: float = 0.0
+    next_speed: float = 0.0
+    enter_time: float = -1.0
+    finish_time: float = -1.0
+    distance: float = 0.0
+    free_time: float = 0.0
+    stops: int = 0
+    wait: float = 0.0
+    wait_total: float = 0.0
+    incoming_time: float = 0.0
+    moved: bool = False
+    harsh: bool = False
+    merge_prev: Vehicle | None = None
+
+
+@dataclass
+class Signal:
+    """A signalised intersection: its green phases (global phase ids) and its clock."""
+
+    intersection: int
+    green_phases: list[int]
+    roadlinks: list[int]
+    phase: int = 0
+    target: int = 0
+    mode: int = MODE_GREEN
+    timer: int = 0
+    elapsed: float = 0.0
+    interval: dict[str, float] = field(default_factory=dict)
+    ttc: dict[int, int] = field(default_factory=dict)
+
+
+INTERVAL_KEYS = (
+    "delay",
+    "vehicle_steps",
+    "throughput",
+    "harsh",
+    "red_runs",
+    "dilemma",
+    "steps",
+    "speed_sum",
+)
+
+
+class ReferenceSim:
+    """The twin simulator.
+
+    Args:
+        scenario: The scenario.
+        first_lanes: The first lane of each vehicle in emission order (the engine's random draw,
+            ``engine.static.veh_first_lane``).
+        n_steps: Steps of demand to lay out.
+        dt: Step length (s).
+        yellow: Yellow time (s).
+        all_red: All-red time (s).
+        green_phases: Per signal (in the network's order of signalised intersections), the local
+            light-phase indices a controller picks from (``engine.green_phase_ids(s)``).
+        turn_speed, harsh_brake, stop_speed, ttc_bin_width, ttc_bins: As the engine's.
+    """
+
+    def __init__(
+        self,
+        scenario: Scenario,
+        first_lanes,
+        n_steps: int,
+        *,
+        dt: float,
+        yellow: float,
+        all_red: float,
+        green_phases: list[list[int]],
+        turn_speed: float = 8.333,
+        harsh_brake: float = -3.0,
+        stop_speed: float = 0.1,
+        ttc_bin_width: float = 0.05,
+        ttc_bins: int = 1000,
+    ) -> None:
+        net = scenario.network
+        self.net = net
+        self.dt = dt
+        self.yellow_steps = round(yellow / dt)
+        self.all_red_steps = round(all_red / dt)
+        self.turn_speed = turn_speed
+        self.harsh_brake = harsh_brake
+        self.stop_speed = stop_speed
+        self.ttc_bin_width = ttc_bin_width
+        self.ttc_bins = ttc_bins
+        self.n_lanes = n_lanes = net.n_lanes
+        n_links = net.n_lanelinks
+
+        # signals, in the network's order of signalised intersections
+        inter_signal = {}
+        self.signals: list[Signal] = []
+        for s, inter in enumerate(int(i) for i in net.signalized):
+            inter_signal[inter] = s
+            base = int(net.intersection_phase_offsets[inter])
+            rls = [k for k in range(net.n_roadlinks) if int(net.roadlink_intersection[k]) == inter]
+            self.signals.append(
+                Signal(inter, [base + int(p) for p in green_phases[s]], rls, interval=self._zero())
+            )
+        self.roadlink_signal = [
+            inter_signal.get(int(net.roadlink_intersection[k]), -1) for k in range(net.n_roadlinks)
+        ]
+        self.light = [GREEN] * net.n_roadlinks
+
+        # drivables: lanes, then lane links
+        self.length = [float(x) for x in net.lane_length] + [float(x) for x in net.lanelink_length]
+        self.max_speed = [float(x) for x in net.lane_max_speed]
+        self.owner = []
+        self.incoming = []
+        for lane in range(n_lanes):
+            s = inter_signal.get(int(net.road_end[int(net.lane_road[lane])]), -1)
+            self.owner.append(s)
+            self.incoming.append(s >= 0)
+        self.link_start = [int(x) for x in net.lanelink_start_lane]
+        self.link_end = [int(x) for x in net.lanelink_end_lane]
+        self.link_roadlink = [int(x) for x in net.lanelink_roadlink]
+        for link in range(n_links):
+            a, b = self.link_start[link], self.link_end[link]
+            self.max_speed.append(min(self.max_speed[a], self.max_speed[b]))
+            self.owner.append(self.roadlink_signal[self.link_roadlink[link]])
+            self.incoming.append(False)
+        link_type = [int(net.roadlink_type[rl]) for rl in self.link_roadlink]
+        self.link_is_turn = [t != GO_STRAIGHT for t in link_type]
+        self.link_priority = [
+            0 if t == GO_STRAIGHT else 1 if t == TURN_LEFT else 2 for t in link_type
+        ]
+        # lane links leaving each lane in the network's order (by end lane): the leader search
+        # takes the first of equally near candidates, as the kernel does
+        out_offsets, out_links = net.lane_out_offsets, net.lane_out_lanelinks
+        self.links_from = [
+            [int(k) for k in out_links[out_offsets[a] : out_offsets[a + 1]]] for a in range(n_lanes)
+        ]
+        self.links_into = [[] for _ in range(n_lanes)]
+        for link in range(n_links):
+            self.links_into[self.link_end[link]].append(link)
+        self.queue: list[list[Vehicle]] = [[] for _ in range(n_lanes + n_links)]
+        self.buffer: list[deque[Vehicle]] = [deque() for _ in range(n_lanes)]
+        self.merge_last: list[Vehicle | None] = [None] * n_lanes
+        self._router: dict[tuple[tuple[int, ...], int, int], int] = {}
+
+        # vehicles, in emission order
+        flows = scenario.flows
+        schedule = emission_schedule(flows, dt, n_steps)
+        assert len(schedule) == len(first_lanes)
+        self.vehicles: list[Vehicle] = []
+        for i, ((step, f), lane) in enumerate(zip(schedule, first_lanes, strict=True)):
+            p = flows.vehicle[f]
+            self.vehicles.append(
+                Vehicle(
+                    index=i,
+                    flow=f,
+                    route=tuple(int(r) for r in flows.route(f)),
+                    first_lane=int(lane),
+                    emit_step=step,
+                    length=float(p[V_LENGTH]),
+                    max_pos_acc=float(p[V_MAX_POS_ACC]),
+                    max_neg_acc=float(p[V_MAX_NEG_ACC]),
+                    usual_pos_acc=float(p[V_USUAL_POS_ACC]),
+                    usual_neg_acc=float(p[V_USUAL_NEG_ACC]),
+                    min_gap=float(p[V_MIN_GAP]),
+                    max_speed=float(p[V_MAX_SPEED]),
+                    headway=float(p[V_HEADWAY]),
+                )
+            )
+        self.step_count = 0
+        self.next_emit = 0
+        self.counters = dict.fromkeys(
+            (
+                "emitted",
+                "waiting",
+                "running",
+                "finished",
+                "harsh",
+                "red_runs",
+                "clamps",
+                "vehicle_steps",
+                "dilemma",
+                "ttc_samples",
+                "arrival_clamps",
+                "overlaps",
+            ),
+            0,
+        )
+        self.totals = dict.fromkeys(("travel_time", "speed_sum", "speed_sq_sum", "distance"), 0.0)
+        self.ttc_hist: dict[int, int] = {}
+        for s in range(len(self.signals)):
+            self._update_lights(s)
+
+    @staticmethod
+    def _zero() -> dict[str, float]:
+        return dict.fromkeys(INTERVAL_KEYS, 0.0)
+
+    # ------------------------------------------------------------------ routing
+    def next_link(self, route: tuple[int, ...], pos: int, lane: int) -> int:
+        """CityFlow's router: the lane link from ``lane`` (on ``route[pos]``) onto the next road
+        whose end lane can still drive the rest of the route and whose end lane index is closest
+        to ``lane``'s (ties: the lower end lane index); -1 on the last road or if none."""
+        key = (route, pos, lane)
+        if key not in self._router:
+            self._router[key] = self._route_link(route, pos, lane)
+        return self._router[key]
+
+    def _route_link(self, route, pos, lane):
+        if pos >= len(route) - 1:
+            return -1
+        net = self.net
+        best, best_key = -1, None
+        for link in self.links_from[lane]:
+            end = self.link_end[link]
+            if int(net.lane_road[end]) != route[pos + 1]:
+                continue
+            if pos + 1 < len(route) - 1 and self.next_link(route, pos + 1, end) < 0:
+                continue  # the rest of the route cannot be driven from this end lane
+            key = (abs(int(net.lane_index[end]) - int(net.lane_index[lane])), end)
+            if best_key is None or key < best_key:
+                best, best_key = link, key
+        return best
+
+    def next_drivable(self, v: Vehicle, d: int, pos: int) -> tuple[int, int]:
+        """The drivable after ``d`` on ``v``'s path and the route position there, or (-1, pos)."""
+        if d < self.n_lanes:
+            link = self.next_link(v.route, pos, d)
+            return (self.n_lanes + link, pos) if link >= 0 else (-1, pos)
+        return self.link_end[d - self.n_lanes], pos + 1
+
+    # ------------------------------------------------------------------ signals
+    def _update_lights(self, s: int) -> None:
+        sig = self.signals[s]
+        net = self.net
+
+        def links_of(phase_index):
+            p = sig.green_phases[phase_index]
+            lo, hi = int(net.phase_roadlink_offsets[p]), int(net.phase_roadlink_offsets[p + 1])
+            return {int(k) for k in net.phase_roadlinks[lo:hi]}
+
+        current, target = links_of(sig.phase), links_of(sig.target)
+        for rl in sig.roadlinks:
+            if sig.mode == MODE_GREEN:
+                self.light[rl] = GREEN if rl in current else RED
+            elif rl in current and rl in target:
+                self.light[rl] = GREEN
+            elif rl in current and sig.mode == MODE_YELLOW:
+                self.light[rl] = YELLOW
+            else:
+                self.light[rl] = RED
+
+    def set_phases(self, requests) -> list[bool]:
+        """Phase requests (index into each signal's green phases, -1 for none)."""
+        switched = []
+        for s, k in enumerate(int(x) for x in requests):
+            sig = self.signals[s]
+            if k < 0 or (sig.mode == MODE_GREEN and k == sig.phase):
+                switched.append(False)
+                continue
+            if sig.mode != MODE_GREEN:  # redirect a change under way
+                switched.append(k != sig.target)
+                if k != sig.target:
+                    sig.target = k
+                    self._update_lights(s)
+                continue
+            switched.append(True)
+            sig.target = k
+            if self.step_count == 0 or (self.yellow_steps == 0 and self.all_red_steps == 0):
+                sig.phase = k
+                sig.elapsed = 0.0
+            elif self.yellow_steps > 0:
+                sig.mode, sig.timer = MODE_YELLOW, self.yellow_steps
+            else:
+                sig.mode, sig.timer = MODE_ALL_RED, self.all_red_steps
+            self._update_lights(s)
+        return switched
+
+    def begin_interval(self) -> None:
+        for sig in self.signals:
+            sig.interval = self._zero()
+            sig.ttc = {}
+
+    def _tick_signals(self) -> None:
+        for s, sig in enumerate(self.signals):
+            sig.elapsed += self.dt
+            sig.interval["steps"] += 1.0
+            if sig.mode == MODE_GREEN:
+                continue
+            sig.timer -= 1
+            if sig.timer > 0:
+                continue
+            if sig.mode == MODE_YELLOW and self.all_red_steps > 0:
+                sig.mode, sig.timer = MODE_ALL_RED, self.all_red_steps
+            else:
+                sig.mode = MODE_GREEN
+                sig.phase = sig.target
+                sig.elapsed = 0.0
+            self._update_lights(s)
+
+    # ------------------------------------------------------------------ one step
+    def step(self) -> None:
+        now = self.step_count * self.dt
+        self._emit(now)
+        self._enter()
+        self._order_merges()
+        self._decide()
+        self._move(now)
+        self._tick_signals()
+        self.step_count += 1
+
+    def _emit(self, now: float) -> None:
+        while (
+            self.next_emit < len(self.vehicles)
+            and self.vehicles[self.next_emit].emit_step <= self.step_count
+        ):
+            v = self.vehicles[self.next_emit]
+            v.state = WAITING
+            v.enter_time = now
+            self.buffer[v.first_lane].append(v)
+            self.counters["emitted"] += 1
+            self.counters["waiting"] += 1
+            self.next_emit += 1
+
+    def _enter(self) -> None:
+        for lane in range(self.n_lanes):
+            if not self.buffer[lane]:
+                continue
+            v = self.buffer[lane][0]
+            q = self.queue[lane]
+            if q and q[-1].dis <= q[-1].length + v.min_gap:
+                continue
+            self.buffer[lane].popleft()
+            q.append(v)
+            v.state, v.drivable, v.route_pos = RUNNING, lane, 0
+            v.next_link = self.next_link(v.route, 0, lane)
+            v.dis = v.speed = v.acc = 0.0
+            self.counters["waiting"] -= 1
+            self.counters["running"] += 1
+
+    def _order_merges(self) -> None:
+        """The vehicles about to merge into each lane, nearest the lane first (ties: straight,
+        left, right, then the lower lane link id): every vehicle on a lane link into the lane, and
+        for each such link the front vehicle of its start lane if it takes that link, the link is
+        not red and the vehicle is within its junction-approach distance."""
+        for v in self.vehicles:
+            v.merge_prev = None
+        for lane in range(self.n_lanes):
+            merging = []
+            for link in self.links_into[lane]:
+                d = self.n_lanes + link
+                for v in self.queue[d]:
+                    merging.append((self.length[d] - v.dis, self.link_priority[link], link, v))
+                start = self.link_start[link]
+                if self.queue[start] and self.light[self.link_roadlink[link]] != RED:
+                    f = self.queue[start][0]
+                    to_line = self.length[start] - f.dis
+                    if f.next_link == link and to_line <= self._approach_distance(f):
+                        merging.append(
+                            (to_line + self.length[d], self.link_priority[link], link, f)
+                        )
+            merging.sort(key=lambda item: item[:3])  # stable: same link keeps its queue order
+            prev = None
+            for *_, v in merging:
+                v.merge_prev = prev
+                prev = v
+            self.merge_last[lane] = prev
+
+    def _approach_distance(self, v: Vehicle) -> float:
+        return v.max_speed * v.max_speed / v.usual_neg_acc / 2 + v.max_speed * self.dt * 2
+
+    def _to_merge(self, u: Vehicle) -> float:
+        """Distance from ``u``'s front to the end of the lane link it is on or takes next."""
+        rem = self.length[u.drivable] - u.dis
+        if u.drivable < self.n_lanes:
+            rem += self.length[self.n_lanes + u.next_link]
+        return rem
+
+    def _find_leader(self, v: Vehicle, d: int, k: int) -> tuple[Vehicle | None, float]:
+        n_lanes = self.n_lanes
+        if d >= n_lanes:
+            u = v.merge_prev
+            if u is not None:
+                return u, (self.length[d] - v.dis) - self._to_merge(u) - u.length
+        elif k > 0:
+            u = self.queue[d][k - 1]
+            return u, u.dis - u.length - v.dis
+        if k > 0:
+            return None, 0.0
+        # the front vehicle of a drivable searches along its path
+        horizon = self._approach_distance(v)
+        cur, pos = d, v.route_pos
+        dist = self.length[d] - v.dis
+        for _ in range(64):
+            nxt, npos = self.next_drivable(v, cur, pos)
+            if nxt < 0:
+                return None, 0.0
+            if nxt >= n_lanes:
+                leader, gap = None, 0.0
+                # the last vehicle of every lane link leaving this lane (they overlap at the start)
+                for link in self.links_from[cur]:
+                    q = self.queue[n_lanes + link]
+                    if q:
+                        g = dist + q[-1].dis - q[-1].length
+                        if leader is None or g < gap:
+                            leader, gap = q[-1], g
+                # the nearest vehicle ahead in the merge into the same end lane (from this
+                # vehicle's own place in it, if it is in it)
+                rem_me = dist + self.length[nxt]
+                u = v.merge_prev if cur == d else None
+                if u is None:
+                    u = self.merge_last[self.link_end[nxt - n_lanes]]
+                while u is not None:
+                    rem_u = self._to_merge(u)
+                    if u is not v and rem_u < rem_me:
+                        g = rem_me - rem_u - u.length
+                        if leader is None or g < gap:
+                            leader, gap = u, g
+                        break
+                    u = u.merge_prev
+                if leader is not None:
+                    return leader, gap
+            elif self.queue[nxt]:
+                u = self.queue[nxt][-1]
+                return u, dist + u.dis - u.length
+            dist += self.length[nxt]
+            if dist > horizon:
+                return None, 0.0
+            cur, pos = nxt, npos
+        return None, 0.0
+
+    def _decide(self) -> None:
+        dt = self.dt
+        for d, q in enumerate(self.queue):
+            owner = self.owner[d]
+            for k, v in enumerate(q):
+                speed = v.speed
+                vn = min(v.max_speed, speed + v.max_pos_acc * dt, self.max_speed[d])
+                leader, gap = self._find_leader(v, d, k)
+                if leader is not None:
+                    vn = min(
+                        vn,
+                        car_follow_speed(
+                            speed,
+                            v.max_neg_acc,
+                            v.usual_neg_acc,
+                            v.min_gap,
+                            v.headway,
+                            leader.speed,
+                            leader.max_neg_acc,
+                            leader.usual_neg_acc,
+                            gap,
+                            dt,
+                        ),
+                    )
+                    if speed > leader.speed:
+                        scaled = max(gap, 0.0) / (speed - leader.speed) * (1.0 / self.ttc_bin_width)
+                        b = int(scaled) if scaled < self.ttc_bins else self.ttc_bins
+                        self.ttc_hist[b] = self.ttc_hist.get(b, 0) + 1
+                        self.counters["ttc_samples"] += 1
+                        if owner >= 0:
+                            ttc = self.signals[owner].ttc
+                            ttc[b] = ttc.get(b, 0) + 1
+                if d < self.n_lanes:
+                    vn = self._junction_speed(v, d, vn)
+                v.next_speed = max(vn, speed - v.max_neg_acc * dt)
+
+    def _junction_speed(self, v: Vehicle, d: int, vn: float) -> float:
+        link = self.next_link(v.route, v.route_pos, d)
+        distance = self.length[d] - v.dis
+        if link < 0 or distance > self._approach_distance(v):
+            return vn
+        light = self.light[self.link_roadlink[link]]
+        blocked = light != GREEN
+        if not blocked:
+            end_queue = self.queue[self.link_end[link]]
+            if end_queue:
+                tail = end_queue[-1]
+                blocked = not (tail.dis > tail.length + v.length or tail.speed >= 2.0)
+        if blocked:
+            if v.speed * v.speed / (2.0 * v.max_neg_acc) > distance:
+                if light != GREEN:  # too close to stop: it goes on
+                    self.counters["dilemma"] += 1
+                    owner = self.owner[d]
+                    if owner >= 0:
+                        self.signals[owner].interval["dilemma"] += 1.0
+            else:
+                return min(
+                    vn,
+                    kernel_stop_before_speed(
+                        v.speed, v.usual_pos_acc, v.usual_neg_acc, v.max_neg_acc, distance, self.dt
+                    ),
+                )
+        if self.link_is_turn[link]:
+            vn = min(vn, self.turn_speed)
+        return vn
+
+    def _move(self, now: float) -> None:
+        dt = self.dt
+        leaving: list[Vehicle] = []
+        speed_sum = speed_sq_sum = distance_sum = 0.0  # this step's, added to the totals after
+        for d, q in enumerate(self.queue):
+            if not q:
+                continue
+            owner = self.owner[d]
+            stays: list[Vehicle] = []
+            leader = None  # the vehicle ahead, if it stays on this drivable
+            for v in q:
+                speed, vn = v.speed, v.next_speed
+                if vn < 0.0:
+                    delta = 0.5 * speed * speed / v.max_neg_acc
+                    vn = 0.0
+                else:
+                    delta = (speed + vn) * dt / 2.0
+                new_dis = v.dis + delta
+                if leader is not None and new_dis > leader.dis - leader.length:
+                    new_dis = max(leader.dis - leader.length, v.dis)
+                    delta = new_dis - v.dis
+                    vn = min(vn, leader.speed)
+                    self.counters["clamps"] += 1
+                acc = (vn - speed) / dt
+                if acc < self.harsh_brake:
+                    if not v.harsh:
+                        self.counters["harsh"] += 1
+                        if owner >= 0:
+                            self.signals[owner].interval["harsh"] += 1.0
+                    v.harsh = True
+                else:
+                    v.harsh = False
+                if vn < self.stop_speed:
+                    if v.moved and speed >= self.stop_speed:
+                        v.stops += 1
+                    v.wait += dt
+                    v.wait_total += dt
+                else:
+                    v.moved = True
+                    v.wait = 0.0
+                v_free = min(v.max_speed, self.max_speed[d])
+                v.distance += delta
+                v.free_time += delta / v_free
+                if self.incoming[d]:
+                    v.incoming_time += dt
+                v.acc, v.speed, v.dis = acc, vn, new_dis
+                speed_sum += vn
+                speed_sq_sum += vn * vn
+                distance_sum += delta
+                if owner >= 0:
+                    iv = self.signals[owner].interval
+                    iv["delay"] += dt - delta / v_free
+                    iv["vehicle_steps"] += 1.0
+                    iv["speed_sum"] += vn
+                if new_dis <= self.length[d]:
+                    stays.append(v)
+                    leader = v
+                else:
+                    leaving.append(v)
+                    leader = None
+            self.queue[d] = stays
+        self.counters["vehicle_steps"] += self.counters["running"]
+        self.totals["speed_sum"] += speed_sum
+        self.totals["speed_sq_sum"] += speed_sq_sum
+        self.totals["distance"] += distance_sum
+
+        arrivals = []
+        for v in leaving:
+            d, x, pos = v.drivable, v.dis, v.route_pos
+            finished = False
+            while x > self.length[d]:
+                nxt, npos = self.next_drivable(v, d, pos)
+                if nxt < 0:
+                    finished = True
+                    break
+                if d < self.n_lanes:  # crossing a stop line
+                    rl = self.link_roadlink[nxt - self.n_lanes]
+                    s = self.roadlink_signal[rl]
+                    if s >= 0:
+                        self.signals[s].interval["throughput"] += 1.0
+                        if self.light[rl] == RED:
+                            self.signals[s].interval["red_runs"] += 1.0
+                            self.counters["red_runs"] += 1
+                x -= self.length[d]
+                d, pos = nxt, npos
+            if finished:
+                v.state = FINISHED
+                v.finish_time = now
+                self.counters["finished"] += 1
+                self.counters["running"] -= 1
+                self.totals["travel_time"] += now - v.enter_time
+                continue
+            v.drivable, v.dis, v.route_pos = d, x, pos
+            if d < self.n_lanes:
+                v.next_link = self.next_link(v.route, pos, d)
+            arrivals.append(v)
+        # arrivals on one drivable queue up farthest first (stable for equal positions)
+        arrivals.sort(key=lambda u: (u.drivable, -u.dis))
+        for v in arrivals:
+            q = self.queue[v.drivable]
+            if q:
+                tail = q[-1]
+                limit = tail.dis - tail.length
+                if v.dis > limit:
+                    if limit < 0.0:
+                        self.counters["overlaps"] += 1
+                    v.dis = max(limit, 0.0)
+                    v.speed = min(v.speed, tail.speed)
+                    self.counters["arrival_clamps"] += 1
+            q.append(v)
+
+
+# --------------------------------------------------------------------------- comparing to an engine
+def ring_vehicles(engine, d: int) -> list[int]:
+    """The vehicles on drivable ``d`` of an engine, front first, read from the ring buffer."""
+    st, dy = engine.static, engine.state
+    base, cap = int(st.ring_offset[d]), int(st.ring_capacity[d])
+    head, n = int(dy.ring_head[d]), int(dy.ring_count[d])
+    return [int(dy.ring[base + (head + k) % cap]) for k in range(n)]
+
+
+def entry_buffer(engine, lane: int) -> list[int]:
+    """The vehicles in a lane's entry buffer, first to enter first."""
+    dy = engine.state
+    out = []
+    v = int(dy.wait_head[lane]) if dy.wait_count[lane] > 0 else -1
+    for _ in range(int(dy.wait_count[lane])):
+        out.append(v)
+        v = int(dy.veh_wait_next[v])
+    return out
+
+
+def twin_for(engine, n_steps: int | None = None) -> ReferenceSim:
+    """A twin of ``engine`` (at time 0) with the engine's options and first-lane draws."""
+    n = engine._horizon_steps if n_steps is None else n_steps
+    schedule = emission_schedule(engine.flows, engine.dt, n)
+    # the engine lays out (at least) the same emissions, in the same order
+    emit_step = engine.static.veh_emit_step
+    laid_out = list(zip(emit_step.tolist(), engine.vehicle_flow.tolist(), strict=True))
+    assert laid_out[: len(schedule)] == schedule, "emission schedules differ"
+    assert len(laid_out) == len(schedule) or emit_step[len(schedule)] >= n
+    return ReferenceSim(
+        engine.scenario,
+        engine.static.veh_first_lane[: len(schedule)],
+        n,
+        dt=engine.dt,
+        yellow=engine.timing.yellow,
+        all_red=engine.timing.all_red,
+        green_phases=[engine.green_phase_ids(s).tolist() for s in range(engine.n_signals)],
+        turn_speed=engine.turn_speed,
+        harsh_brake=engine.harsh_brake,
+    )
+
+
+_VEHICLE_FIELDS = (  # twin attribute, engine field (compared for every vehicle of the schedule)
+    ("state", "veh_state"),
+    ("drivable", "veh_drivable"),
+    ("route_pos", "veh_route_pos"),
+    ("next_link", "veh_next_link"),
+    ("stops", "veh_stops"),
+    ("flags", "veh_flags"),
+    ("dis", "veh_dis"),
+    ("speed", "veh_speed"),
+    ("acc", "veh_acc"),
+    ("enter_time", "veh_enter_time"),
+    ("finish_time", "veh_finish_time"),
+    ("distance", "veh_distance"),
+    ("free_time", "veh_free_time"),
+    ("wait", "veh_wait"),
+    ("wait_total", "veh_wait_total"),
+    ("incoming_time", "veh_incoming_time"),
+)
+_COUNTERS = (  # twin counter, index into Dynamic.counters
+    ("emitted", 0),
+    ("waiting", 1),
+    ("running", 2),
+    ("finished", 3),
+    ("harsh", 6),
+    ("red_runs", 7),
+    ("clamps", 8),
+    ("vehicle_steps", 9),
+    ("dilemma", 10),
+    ("ttc_samples", 11),
+    ("arrival_clamps", 12),
+    ("overlaps", 13),
+)
+_TOTALS = (("travel_time", 0), ("speed_sum", 1), ("speed_sq_sum", 2), ("distance", 3))
+
+
+def _vehicle_value(v: Vehicle, attr: str) -> float:
+    if attr == "flags":  # core.kernels.FLAG_MOVED | FLAG_HARSH
+        return int(v.moved) | (int(v.harsh) << 1)
+    return getattr(v, attr)
+
+
+def differences(sim: ReferenceSim, engine, tol: float = 1e-9, limit: int = 10) -> list[str]:
+    """Where the engine's state differs from the twin's (empty if they agree).
+
+    Floats agree when they are within ``tol`` (relative above 1); everything else exactly.
+    """
+    dy = engine.state
+    out: list[str] = []
+
+    def close(a, b):
+        return np.abs(a - b) <= tol * np.maximum(1.0, np.maximum(np.abs(a), np.abs(b)))
+
+    if engine.steps != sim.step_count:
+        out.append(f"step {engine.steps} != {sim.step_count}")
+    counters = dy.counters.tolist()
+    if engine.steps != counters[5] or sim.next_emit != counters[4]:
+        out.append(f"step/next emission counters {counters[4:6]} twin {sim.next_emit}")
+    for name, i in _COUNTERS:
+        if counters[i] != sim.counters[name]:
+            out.append(f"counter {name}: engine {counters[i]} twin {sim.counters[name]}")
+    for name, i in _TOTALS:
+        if not close(float(dy.totals[i]), sim.totals[name]):
+            out.append(f"total {name}: engine {dy.totals[i]!r} twin {sim.totals[name]!r}")
+    hist = np.zeros(sim.ttc_bins + 1, dtype=np.int64)
+    for b, c in sim.ttc_hist.items():
+        hist[b] = c
+    if not np.array_equal(hist, dy.ttc_hist):
+        out.append(f"ttc histogram: bins {np.flatnonzero(hist != dy.ttc_hist)[:5]} differ")
+    n = len(sim.vehicles)
+    for attr, fld in _VEHICLE_FIELDS:
+        got = getattr(dy, fld)[:n]
+        want = np.array([_vehicle_value(v, attr) for v in sim.vehicles], dtype=got.dtype)
+        ok = close(got, want) if got.dtype.kind == "f" else got == want
+        for i in np.flatnonzero(~ok)[:limit]:
+            out.append(f"vehicle {i}: {attr} engine {got[i]!r} twin {want[i]!r}")
+    for d, q in enumerate(sim.queue):
+        if int(dy.ring_count[d]) != len(q) or ring_vehicles(engine, d) != [v.index for v in q]:
+            out.append(
+                f"drivable {d}: engine {ring_vehicles(engine, d)} twin {[v.index for v in q]}"
+            )
+    for lane, buf in enumerate(sim.buffer):
+        if int(dy.wait_count[lane]) != len(buf) or (
+            buf and entry_buffer(engine, lane) != [v.index for v in buf]
+        ):
+            out.append(f"entry buffer {lane}: engine {entry_buffer(engine, lane)} twin {list(buf)}")
+    if dy.roadlink_light.tolist() != sim.light:
+        out.append(f"lights: engine {dy.roadlink_light.tolist()} twin {sim.light}")
+    for s, sig in enumerate(sim.signals):
+        got = (int(dy.signal_phase[s]), int(dy.signal_target[s]), int(dy.signal_mode[s]))
+        want = (sig.phase, sig.target, sig.mode)
+        if sig.mode != MODE_GREEN:
+            got, want = (*got, int(dy.signal_timer[s])), (*want, sig.timer)
+        if got != want or not close(float(dy.signal_elapsed[s]), sig.elapsed):
+            out.append(f"signal {s}: engine {got} twin {want}")
+        iv = np.array([sig.interval[key] for key in INTERVAL_KEYS])
+        for j in np.flatnonzero(~close(dy.signal_interval[s, : len(iv)], iv)):
+            out.append(
+                f"signal {s} interval {INTERVAL_KEYS[j]}: engine {dy.signal_interval[s, j]!r} "
+                f"twin {iv[j]!r}"
+            )
+        hist = np.zeros(sim.ttc_bins + 1, dtype=np.int64)
+        for b, c in sig.ttc.items():
+            hist[b] = c
+        if not np.array_equal(hist, dy.signal_ttc_hist[s]):
+            out.append(f"signal {s} ttc histogram differs")
+    return out[:limit]
+
+
+# --------------------------------------------------------------------------- small test scenarios
+def scenario_from(roadnet: dict, flows: list[dict], name: str = "test") -> Scenario:
+    """A scenario from a roadnet dict and a flow list (as CityFlow JSON would decode)."""
+    network = parse_roadnet(roadnet)
+    return Scenario(name, network, parse_flows(flows, network))
+
+
+def vehicle(**overrides: float) -> dict:
+    """The datasets' vehicle parameters, with some changed."""
+    return {**DEFAULT_VEHICLE, **overrides}
+
+
+def corridor_scenario(
+    n_vehicles: int = 10, interval: float = 4.0, block: float = 300.0, **veh: float
+) -> Scenario:
+    """One signal and one route: west to east straight through ``intersection_1_1``."""
+    roadnet = grid_roadnet(1, 1, block_ew=block, block_ns=block)
+    flow = {
+        "vehicle": vehicle(**veh),
+        "route": ["road_0_1_0", "road_1_1_0"],
+        "interval": interval,
+        "startTime": 0,
+        "endTime": interval * (n_vehicles - 1),
+    }
+    return scenario_from(roadnet, [flow], "corridor")
+
+
+def grid_scenario(
+    rows: int,
+    cols: int,
+    *,
+    block_ew: float = 200.0,
+    block_ns: float = 200.0,
+    rate: float = 400.0,
+    seed: int = 0,
+    duration: float = 300.0,
+    **grid: float,
+) -> Scenario:
+    """A synthetic grid with Poisson demand."""
+    roadnet = grid_roadnet(rows, cols, block_ew=block_ew, block_ns=block_ns, **grid)
+    flows = poisson_demand(roadnet, duration=duration, rate=rate, seed=seed)
+    return scenario_from(roadnet, flows, f"grid_{rows}x{cols}")
