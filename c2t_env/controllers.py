@@ -96,6 +96,12 @@ class MaxPressureController:
         self._links = np.asarray(links, dtype=np.int64)
         self._n_green = len(phases)
         self._offsets = offsets
+        # padded (signal, phase) -> flat green-phase index, for a vectorised argmax
+        n_green = np.diff(offsets)
+        width = int(n_green.max()) if len(n_green) else 1
+        cols = np.arange(width)
+        self._valid = cols[None, :] < n_green[:, None]
+        self._flat = np.where(self._valid, offsets[:-1, None] + cols[None, :], 0)
 
     def phase_pressures(self, engine: Engine) -> np.ndarray:
         """Pressure of every green phase of every signal, flattened like the engine's list."""
@@ -104,13 +110,12 @@ class MaxPressureController:
 
     def act(self, engine: Engine, due: np.ndarray) -> np.ndarray:
         flat = self.phase_pressures(engine)
-        current = engine.target_phases
-        out = np.empty(engine.n_signals, dtype=np.int64)
-        for s in range(engine.n_signals):
-            seg = flat[self._offsets[s] : self._offsets[s + 1]]
-            best = float(seg.max())
-            out[s] = current[s] if seg[current[s]] >= best else int(np.argmax(seg))
-        return out
+        table = np.where(self._valid, flat[self._flat], -np.inf)
+        best = table.argmax(axis=1)
+        current = engine.target_phases.astype(np.int64)
+        rows = np.arange(engine.n_signals)
+        keep = table[rows, current] >= table[rows, best]
+        return np.where(keep, current, best)
 
 
 CONTROLLERS: dict[str, Callable[..., Controller]] = {

@@ -174,7 +174,7 @@ def network_metrics(engine: Engine, recorder: EpisodeRecorder | None = None) -> 
         "finished": int(c[C_FINISHED]),
         "running": engine.counts()["running"],
         "waiting": engine.counts()["waiting"],
-        "att": engine.average_travel_time(),
+        "att": float(engine.average_travel_time()),
         "throughput": int(c[C_FINISHED]),
         "delay": float(delay.mean()) if emitted else 0.0,
         "stops_per_vehicle": float(dy.veh_stops[:emitted].mean()) if emitted else 0.0,
