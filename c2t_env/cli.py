@@ -233,7 +233,49 @@ def build_parser() -> argparse.ArgumentParser:
         "--seed", type=int, default=None, help="demand seed (default: the built-in's own, 0)"
     )
     gen.set_defaults(handler=cmd_generate)
+
+    ren = commands.add_parser(
+        "render",
+        help="animate an episode of a controller as a GIF (or one PNG frame)",
+        description="Run a controller on a scenario and write an animated GIF with a frame "
+        "every --every seconds: lanes coloured by queue (green empty, red jammed), signals by "
+        "their current phase with a yellow ring while changing. An --out ending in .png writes "
+        "the last frame only.",
+        epilog="example:\n  c2t render --scenario jinan_1 --controller maxpressure --out run.gif\n",
+        formatter_class=argparse.RawDescriptionHelpFormatter,
+    )
+    ren.add_argument("--scenario", default="grid_3x4", metavar="NAME", help="scenario name")
+    ren.add_argument(
+        "--controller",
+        default="maxpressure",
+        help="fixedtime, maxpressure or random (default: %(default)s)",
+    )
+    ren.add_argument("--seconds", type=float, default=3600.0, help="simulated seconds")
+    ren.add_argument("--every", type=float, default=60.0, help="seconds between two frames")
+    ren.add_argument("--fps", type=int, default=4, help="frames per second of the GIF")
+    ren.add_argument("--seed", type=int, default=0, help="engine seed")
+    ren.add_argument("--out", default="run.gif", help="output .gif (or .png for one frame)")
+    ren.set_defaults(handler=cmd_render)
+
+    _register_plugins(commands)
     return parser
+
+
+def _register_plugins(commands: argparse._SubParsersAction) -> None:
+    """Commands of other C2T packages (the reward layer, the recipes), via entry points.
+
+    ``c2t_env`` never imports them directly: a package adds commands by declaring a
+    ``c2t.commands`` entry point whose target is ``register(subparsers)``.
+    """
+    from importlib.metadata import entry_points
+
+    for ep in sorted(entry_points(group="c2t.commands"), key=lambda e: e.name):
+        try:
+            register = ep.load()
+        except ImportError as exc:  # a package that is installed but broken: say so, go on
+            print(f"warning: c2t commands from {ep.value} unavailable: {exc}", file=sys.stderr)
+            continue
+        register(commands)
 
 
 # ----------------------------------------------------------------------------------- simulate
@@ -458,6 +500,27 @@ def cmd_generate(args: argparse.Namespace) -> int:
         raise ConfigError(f"--out: cannot write into {args.out}: {exc.strerror or exc}") from None
     for path in paths:
         print(path)
+    return 0
+
+
+def cmd_render(args: argparse.Namespace) -> int:
+    """``c2t render``: an animated GIF (or a PNG frame) of a controlled episode."""
+    from c2t_env.controllers import make_controller
+    from c2t_env.engine import Engine
+    from c2t_env.render import render_episode
+    from c2t_env.scenarios import get_scenario
+
+    if not args.every > 0 or not args.seconds > 0:
+        raise ConfigError("--every and --seconds must be > 0")
+    engine = Engine(get_scenario(args.scenario), seed=args.seed)
+    controller = make_controller(args.controller)
+    try:
+        n = render_episode(
+            engine, controller, args.seconds, args.out, every=args.every, fps=args.fps
+        )
+    except OSError as exc:
+        raise ConfigError(f"--out: cannot write {args.out}: {exc.strerror or exc}") from None
+    print(f"{args.out}: {n} frame(s) of {engine.scenario.name} under {args.controller}")
     return 0
 
 

@@ -1,8 +1,9 @@
 """Frames of the network for ``render()`` and ``c2t render``: matplotlib's Agg backend.
 
-Each road is drawn as one line per lane, coloured by the lane's queue (stopped vehicles per jam
-capacity: green empty, red full); each signal is a disc coloured by its current green phase, with a
-yellow ring while it changes phase (yellow or all-red).
+Each lane is a thin grey line; its queue is drawn over it from the stop line back, as long as the
+stopped vehicles stand (7.5 m each), coloured from yellow to red at ``QUEUE_RED`` of the lane's jam
+capacity and beyond. Each signal is a disc coloured by its current green phase, with a yellow ring
+while it changes phase (yellow or all-red).
 """
 
 from __future__ import annotations
@@ -13,6 +14,7 @@ from c2t_env.engine import Engine
 from c2t_env.layout import SignalLayout
 
 JAM_SPACING = 7.5  # m of lane per stopped vehicle
+QUEUE_RED = 0.25  # queue / jam capacity drawn in full red
 
 
 class Renderer:
@@ -37,7 +39,7 @@ class Renderer:
         self._ax = self._fig.add_axes((0, 0, 1, 0.95))
         self._ax.set_aspect("equal")
         self._ax.axis("off")
-        segments = []
+        starts, ends = [], []
         for lane in range(net.n_lanes):
             r = int(net.lane_road[lane])
             pts = net.road_points[net.road_point_offsets[r] : net.road_point_offsets[r + 1]]
@@ -45,16 +47,24 @@ class Renderer:
             norm = float(np.hypot(*d)) or 1.0
             right = np.array([d[1], -d[0]]) / norm  # lanes lie to the right of the centre line
             offset = (net.lane_index[lane] + 0.5) * net.lane_width[lane]
-            segments.append(pts + right * offset)
+            starts.append(pts[0] + right * offset)
+            ends.append(pts[-1] + right * offset)
+        self._lane_start = np.asarray(starts)
+        self._lane_end = np.asarray(ends)
+        self._road_len = np.maximum(np.linalg.norm(self._lane_end - self._lane_start, axis=1), 1e-9)
         self._capacity = np.maximum(net.lane_length / JAM_SPACING, 1.0)
-        self._lines = LineCollection(segments, linewidths=1.2, cmap="RdYlGn_r")
-        self._lines.set_clim(0.0, 1.0)
+        base = np.stack([self._lane_start, self._lane_end], axis=1)
+        self._ax.add_collection(LineCollection(base, linewidths=0.8, colors="0.8"))
+        # queues: a segment back from the stop line, as long as the stopped vehicles stand,
+        # coloured from yellow (short) to red (QUEUE_RED of the lane's jam capacity and more)
+        self._lines = LineCollection(base, linewidths=2.5, cmap="YlOrRd")
+        self._lines.set_clim(0.0, QUEUE_RED)
         self._ax.add_collection(self._lines)
         xy = net.intersection_xy[engine.signal_intersections]
         self._signals = self._ax.scatter(
             xy[:, 0],
             xy[:, 1],
-            s=60,
+            s=90,
             c=np.zeros(len(xy)),
             cmap="tab10",
             vmin=0,
@@ -64,6 +74,13 @@ class Renderer:
         )
         self._ax.autoscale_view()
         self._title = self._fig.suptitle("", fontsize=10)
+        self._fig.text(
+            0.01,
+            0.01,
+            "queues drawn back from each stop line (yellow short, red long); "
+            "discs: phase of each signal (yellow ring: changing)",
+            fontsize=8,
+        )
         self._window = None
 
     def frame(self, engine: Engine | None = None) -> np.ndarray:
@@ -71,8 +88,13 @@ class Renderer:
         engine = engine or self.engine
         from matplotlib.backends.backend_agg import FigureCanvasAgg
 
-        queue = engine.lane_waiting_counts() / self._capacity
-        self._lines.set_array(np.clip(queue, 0.0, 1.0))
+        stopped = engine.lane_waiting_counts()
+        frac = np.clip(stopped * JAM_SPACING / self._road_len, 0.0, 1.0)[:, None]
+        tail = self._lane_end - (self._lane_end - self._lane_start) * frac
+        self._lines.set_segments(np.stack([tail, self._lane_end], axis=1))
+        self._lines.set_array(
+            np.clip(stopped / self._capacity, 0.0, QUEUE_RED) + 0.02 * (stopped > 0)
+        )
         self._signals.set_array(engine.state.signal_phase.astype(float))
         changing = engine.state.signal_mode != 0
         self._signals.set_edgecolors(np.where(changing[:, None], [[1, 0.8, 0, 1]], [[0, 0, 0, 0]]))
@@ -138,6 +160,9 @@ def render_episode(
         frames.append(renderer.frame(engine))
         if progress is not None:
             progress(chunk)
+    if str(out_path).lower().endswith(".png"):
+        Image.fromarray(frames[-1]).save(out_path)
+        return 1
     images = [Image.fromarray(f) for f in frames]
     images[0].save(
         out_path, save_all=True, append_images=images[1:], duration=int(1000 / fps), loop=0
