@@ -1,0 +1,379 @@
+"""The reward layer's commands: ``c2t collect`` and ``c2t label``.
+
+:func:`register` adds them to the main ``c2t`` parser (``c2t_env.cli`` discovers it through an
+entry point); ``python -m c2t_reward.cli ...`` runs them on their own through :func:`main`.
+
+* ``c2t collect``: roll out a controller on a scenario and write the observation buffer (.npz).
+* ``c2t label``: sample caption pairs from a buffer, label them with a judge under a prompt
+  through the SQLite label store (resumable), print a summary and write the label set (.npz).
+
+Errors a user can cause print ``error: <message>`` on stderr and exit with code 2, without a
+traceback. Heavy modules are imported inside the command functions.
+"""
+
+from __future__ import annotations
+
+import argparse
+import sys
+import time
+from collections.abc import Callable
+from pathlib import Path
+from typing import Any
+
+#: Exit code for errors a user caused (argparse uses the same code for bad options).
+EXIT_USAGE = 2
+
+#: Judges ``c2t label`` knows by name (the LLM ones come from ``c2t_reward.judges.make_judge``).
+JUDGE_CHOICES: tuple[str, ...] = ("rubric", "llama_cpp", "openai")
+
+
+def _user_errors() -> tuple[type[BaseException], ...]:
+    from c2t_reward.collect import env_user_errors
+    from c2t_reward.records import RewardError
+
+    # The env's own user errors too (judges reuse its ConfigError); collect.py, the one module
+    # allowed to import c2t_env, hands them over.
+    return (RewardError, *env_user_errors())
+
+
+def _guarded(command: Callable[[argparse.Namespace], int]) -> Callable[[argparse.Namespace], int]:
+    """``command`` with user errors turned into ``error: ...`` and exit code 2."""
+
+    def run(args: argparse.Namespace) -> int:
+        try:
+            return command(args)
+        except _user_errors() as exc:
+            print(f"error: {exc}", file=sys.stderr)
+            return EXIT_USAGE
+
+    run.__doc__ = command.__doc__
+    return run
+
+
+def _console() -> Any:
+    from rich.console import Console
+
+    return Console()
+
+
+# ----------------------------------------------------------------------------------- collect
+def cmd_collect(args: argparse.Namespace) -> int:
+    """``c2t collect``: roll out episodes and write the observation buffer."""
+    from c2t_reward.collect import collect
+
+    start = time.perf_counter()
+    buffer = collect(
+        args.scenario,
+        args.controller,
+        episodes=args.episodes,
+        seed=args.seed,
+        seconds=args.seconds,
+        dt=args.dt,
+        progress=not args.quiet,
+    )
+    wall = time.perf_counter() - start
+    path = buffer.save(args.out)
+    from rich.table import Table
+
+    table = Table(title=f"observation buffer {path}", show_header=False)
+    meta = buffer.metadata
+    for key, value in (
+        ("scenario", meta["scenario"]),
+        ("controller", meta["controller"]),
+        ("episodes", meta["episodes"]),
+        ("seconds per episode", f"{meta['seconds']:g}"),
+        ("seeds", ", ".join(map(str, meta["seeds"]))),
+        ("signals", meta["n_signals"]),
+        ("records", len(buffer)),
+        ("caption schema", f"{meta['schema_version']} ({meta['schema_hash']})"),
+        ("wall time", f"{wall:.2f} s"),
+    ):
+        table.add_row(key, str(value))
+    _console().print(table)
+    return 0
+
+
+# ------------------------------------------------------------------------------------- label
+def make_judge_by_name(name: str, **options: Any) -> Any:
+    """The judge called ``name``.
+
+    The registry ``c2t_reward.judges.make_judge`` (with the LLM judges ``llama_cpp`` and
+    ``openai``) is used when it can be imported; without it only ``rubric`` is available.
+    """
+    try:
+        from c2t_reward.judges import make_judge
+    except ImportError:
+        make_judge = None
+    if make_judge is not None:
+        from c2t_reward.records import RewardError
+
+        try:
+            return make_judge(name, **options)
+        except RewardError:
+            raise
+        except (ValueError, TypeError) as exc:
+            # the registry's errors are ValueErrors; a TypeError is an option the judge lacks
+            raise RewardError(f"judge {name!r}: {exc}") from None
+    # >>> fallback without the judge registry: only the rubric judge
+    from c2t_reward.judges.rubric import RubricJudge
+    from c2t_reward.records import RewardError
+
+    if name != "rubric":
+        raise RewardError(
+            f"judge {name!r} needs c2t_reward.judges.make_judge, which cannot be imported; "
+            "use --judge rubric"
+        )
+    return RubricJudge(**options)
+
+
+def parse_judge_options(items: list[str] | None) -> dict[str, Any]:
+    """``KEY=VALUE`` strings as judge keyword arguments (a VALUE that parses as JSON is used
+    parsed: ``margin=0.2`` gives a float, ``model=x.gguf`` a string).
+
+    Raises:
+        RewardError: An item has no ``=``.
+    """
+    import json
+
+    from c2t_reward.records import RewardError
+
+    options: dict[str, Any] = {}
+    for item in items or []:
+        key, sep, value = item.partition("=")
+        if not sep or not key:
+            raise RewardError(f"--judge-option: expected KEY=VALUE, got {item!r}")
+        try:
+            options[key] = json.loads(value)
+        except json.JSONDecodeError:
+            options[key] = value
+    return options
+
+
+def _fmt(value: float, percent: bool = False) -> str:
+    if value != value:  # NaN
+        return "n/a"
+    return f"{100 * value:.1f} %" if percent else f"{value:g}"
+
+
+def default_labelset_path(db: str | Path, prompt: str, judge: str) -> Path:
+    """Where ``c2t label`` writes the label set: next to the db, named by prompt and judge."""
+    db = Path(db)
+    prompt_stem = Path(prompt).stem
+    return db.with_name(f"{db.stem}.{prompt_stem}.{judge}.labelset.npz")
+
+
+def cmd_label(args: argparse.Namespace) -> int:
+    """``c2t label``: sample pairs, label them through the store, summarise, save the set."""
+    from c2t_reward.labels import LabelStore, label_pairs
+    from c2t_reward.pairs import ObservationBuffer, PairConfig, sample_pairs
+    from c2t_reward.prompts import load_prompt
+    from c2t_reward.records import RewardError
+
+    for export in args.export or []:  # checked before any work is done
+        if not export.endswith((".parquet", ".csv")):
+            raise RewardError(f"--export {export}: expected a .parquet or .csv file name")
+    timings: dict[str, float] = {}
+    t0 = time.perf_counter()
+    buffer = ObservationBuffer.load(args.buffer)
+    prompt = load_prompt(args.prompt)
+    config = PairConfig(
+        alpha=args.alpha,
+        beta=args.beta,
+        gamma=args.gamma,
+        delta1=args.delta1,
+        delta2=args.delta2,
+        max_candidates=args.max_candidates,
+    )
+    # >>> LLM judges (llama_cpp, openai): their settings (model path, server URL, ...) come as
+    # --judge-option KEY=VALUE and go to c2t_reward.judges.make_judge(name, **options).
+    judge_options = parse_judge_options(args.judge_option)
+    if args.judge == "rubric" and args.judge_sleep:
+        judge_options["sleep_s"] = args.judge_sleep  # test-only: play a slow judge
+    judge = make_judge_by_name(args.judge, **judge_options)
+    timings["load"] = time.perf_counter() - t0
+
+    try:
+        t0 = time.perf_counter()
+        pairs = sample_pairs(buffer, args.pairs, config, seed=args.seed)
+        timings["pairs"] = time.perf_counter() - t0
+
+        t0 = time.perf_counter()
+        with LabelStore(args.db) as store:
+            labels = label_pairs(
+                buffer,
+                pairs,
+                judge,
+                prompt,
+                store,
+                both_orders=not args.one_order,
+                progress=not args.quiet,
+                batch_size=args.batch_size,
+            )
+        timings["label"] = time.perf_counter() - t0
+    finally:
+        judge.close()
+    out = Path(args.out) if args.out else default_labelset_path(args.db, args.prompt, args.judge)
+    labels.save(out)
+    if args.export:
+        with LabelStore(args.db) as store:
+            for export in args.export:
+                if export.endswith(".parquet"):
+                    store.export_parquet(export)
+                else:
+                    store.export_csv(export)
+
+    stats = labels.stats
+    assert stats is not None
+    from rich.table import Table
+
+    table = Table(title=f"labels: judge {stats.judge}, prompt {stats.prompt}", show_header=False)
+    table.add_column("quantity")
+    table.add_column("value", overflow="fold")
+    for key, value in (
+        ("records", str(len(buffer))),
+        ("pairs", str(stats.pairs)),
+        ("same-junction time-shift pairs", f"{int(pairs.window.sum())}"),
+        ("questions (both orders)" if stats.both_orders else "questions", str(stats.questions)),
+        ("asked now / from the store", f"{stats.asked} / {stats.cached}"),
+        ("decisive labels", str(stats.decisive)),
+        ("decisive rate", _fmt(stats.decisive_rate, True)),
+        ("order agreement", _fmt(stats.order_agreement, True)),
+        ("balance (share of 1, first order)", _fmt(stats.balance, True)),
+        ("model id", stats.model_id),
+        ("label store", str(args.db)),
+        ("label set", str(out)),
+        (
+            "wall time",
+            f"load {timings['load']:.2f} s, pairs {timings['pairs']:.2f} s, "
+            f"label {timings['label']:.2f} s",
+        ),
+    ):
+        table.add_row(key, value)
+    _console().print(table)
+    return 0
+
+
+# ------------------------------------------------------------------------------------ parser
+def register(subparsers: argparse._SubParsersAction) -> None:
+    """Add ``collect`` and ``label`` to the ``c2t`` command parser.
+
+    Each command's function is stored as ``handler`` (``args.handler(args)`` returns the exit
+    code and handles the reward layer's user errors itself).
+    """
+    col = subparsers.add_parser(
+        "collect",
+        help="roll out a controller and write an observation buffer of records and captions",
+        description=(
+            "Roll out episodes of a signal controller on a scenario; at every decision point "
+            "store each deciding signal's record of the interval and its caption. Writes an "
+            ".npz observation buffer."
+        ),
+    )
+    col.add_argument("--scenario", default="grid_3x4", help="scenario name (default grid_3x4)")
+    col.add_argument(
+        "--controller",
+        default="maxpressure",
+        help="random, fixedtime or maxpressure (policy checkpoints come with the recipes)",
+    )
+    col.add_argument("--episodes", type=int, default=1, help="episodes to roll out (default 1)")
+    col.add_argument("--seconds", type=float, default=3600.0, help="seconds per episode")
+    col.add_argument("--seed", type=int, default=0, help="seed of episode 0 (episode k: seed+k)")
+    col.add_argument("--dt", type=float, default=1.0, help="engine step in seconds (default 1)")
+    col.add_argument("--out", default="buffer.npz", help="output file (default buffer.npz)")
+    col.add_argument("--quiet", action="store_true", help="no progress bar")
+    col.set_defaults(handler=_guarded(cmd_collect))
+
+    lab = subparsers.add_parser(
+        "label",
+        help="sample caption pairs from a buffer and label them with a judge",
+        description=(
+            "Sample caption pairs from an observation buffer (p_pair: congestion and safety "
+            "contrasts, same-junction time shifts), ask a judge under a prompt, in both orders, "
+            "through a resumable SQLite label store, and write the decisive labels as a label "
+            "set (.npz) next to the store."
+        ),
+    )
+    lab.add_argument("--buffer", required=True, help="observation buffer (.npz) from c2t collect")
+    lab.add_argument("--pairs", type=int, default=2000, help="pairs to sample (default 2000)")
+    lab.add_argument(
+        "--judge",
+        default="rubric",
+        choices=JUDGE_CHOICES,
+        help="judge: rubric (default, deterministic), llama_cpp or openai",
+    )
+    lab.add_argument(
+        "--prompt",
+        default="default",
+        help="prompt name (default, efficiency, safety, energy) or file",
+    )
+    lab.add_argument("--db", default="labels.sqlite", help="label store (default labels.sqlite)")
+    lab.add_argument("--out", default=None, help="label-set file (default: next to the db)")
+    lab.add_argument("--seed", type=int, default=0, help="pair-sampling seed (default 0)")
+    lab.add_argument("--alpha", type=float, default=1.0, help="weight of the congestion contrast")
+    lab.add_argument("--beta", type=float, default=1.0, help="weight of the safety contrast")
+    lab.add_argument("--gamma", type=float, default=1.0, help="weight of same-junction time shifts")
+    lab.add_argument("--delta1", type=float, default=30.0, help="shortest time shift (s)")
+    lab.add_argument("--delta2", type=float, default=120.0, help="longest time shift (s)")
+    lab.add_argument(
+        "--max-candidates",
+        type=int,
+        default=2_000_000,
+        help="pairs enumerated exactly; larger buffers use a seeded candidate subsample",
+    )
+    lab.add_argument(
+        "--judge-option",
+        action="append",
+        metavar="KEY=VALUE",
+        help="a judge setting (repeatable), e.g. margin=0.2 or, for LLM judges, model=... url=...",
+    )
+    lab.add_argument(
+        "--export",
+        action="append",
+        metavar="FILE",
+        help="also export the whole label store to FILE (.parquet or .csv; repeatable)",
+    )
+    lab.add_argument("--one-order", action="store_true", help="ask each pair in one order only")
+    lab.add_argument("--batch-size", type=int, default=32, help="questions per store commit")
+    lab.add_argument("--quiet", action="store_true", help="no progress bar")
+    # test-only: seconds the rubric judge sleeps per judgment (plays a slow judge)
+    lab.add_argument("--judge-sleep", type=float, default=0.0, help=argparse.SUPPRESS)
+    lab.set_defaults(handler=_guarded(cmd_label))
+
+
+def build_parser() -> argparse.ArgumentParser:
+    """A stand-alone parser with the reward layer's commands."""
+    parser = argparse.ArgumentParser(
+        prog="python -m c2t_reward.cli",
+        description="C2T reward layer: collect observation buffers and label caption pairs.",
+    )
+    commands = parser.add_subparsers(dest="command", metavar="COMMAND")
+    register(commands)
+    return parser
+
+
+def main(argv: list[str] | None = None) -> int:
+    """Run the reward layer's commands on their own.
+
+    Args:
+        argv: The arguments (without the program name); ``sys.argv[1:]`` by default.
+
+    Returns:
+        The exit code: 0 on success, 2 for a user error.
+    """
+    parser = build_parser()
+    try:
+        args = parser.parse_args(argv)
+    except SystemExit as exc:  # --help or an argparse usage error
+        return exc.code if isinstance(exc.code, int) else EXIT_USAGE
+    if args.command is None:
+        parser.print_help()
+        return EXIT_USAGE
+    try:
+        return args.handler(args)
+    except KeyboardInterrupt:
+        print("interrupted", file=sys.stderr)
+        return 130
+
+
+if __name__ == "__main__":  # pragma: no cover
+    sys.exit(main())

@@ -1,0 +1,722 @@
+"""The label store and the preference set D_pref (paper eq. ``Dpref``).
+
+Label store
+-----------
+:class:`LabelStore` is one SQLite file in WAL mode. A label is the judge's verdict on one
+*ordered* question ``(caption_1, caption_2)``, keyed by the sha256 of (prompt sha256, judge name,
+judge model_id, caption-schema hash, caption_1, caption_2): asking ``(c1, c2)`` and ``(c2, c1)``
+are two labels. Verdicts are stored as ``1``, ``2`` or ``0`` (undecided). Each batch of answers is
+written in one ``INSERT OR IGNORE`` transaction, so:
+
+* a rerun never asks a stored question again;
+* a labelling process killed at any moment loses at most the batch it was judging (asked again
+  on the next run) and never leaves a partial or duplicate label (SQLite transactions are atomic
+  and the key is the primary key);
+* several processes may write at once (WAL mode, a busy timeout, ``BEGIN IMMEDIATE``); two that
+  answer the same question keep the first answer.
+
+Preference set
+--------------
+:func:`label_pairs` asks every sampled pair ``(a, b)`` as ``(c_a, c_b)`` and, by default, also as
+``(c_b, c_a)``. A pair is **decisive** when both orders agree on the same observation (the first
+says 1 and the second 2, or the reverse): the position-bias guard. With one order only, any
+answer 1 or 2 is decisive. In the :class:`LabelSet`, label 1 means observation ``a`` is preferred.
+
+Statistics (:class:`LabelStats`): the decisive rate (decisive pairs / pairs), the order agreement
+(among pairs answered 1 or 2 in both orders, the share whose two answers name the same
+observation) and the balance (share of answer 1 among the first-order answers; pairs are
+oriented at random, so an unbiased judge gives about 0.5 and a judge that answers by position
+gives about 0 or 1). :meth:`LabelStore.statistics` gives the same per judge over the whole store.
+
+Template weights
+----------------
+The paper weighs each decisive pair by ``w ∝ 1 / nu(tpl(c1, c2))``, with ``nu`` the number of
+occurrences of the pair's rendering template. Our captions always render the same 19 slots, so
+what varies in the rendering, apart from digits, is the signature of each caption
+(:func:`caption_signature`): the phase, how many approaches have a queue (0-4), the TTC state
+(``none``: no closing pair, ``low``: under 1.5 s, ``ok``), the red-light flag, whether any harsh
+brake occurred, and whether a nearest vehicle exists. The template of a pair is the unordered
+pair of its two signatures (:func:`pair_template`); ``nu`` counts templates over the decisive
+labels of the set, and the weights are normalised to mean 1 (:func:`template_weights`).
+"""
+
+from __future__ import annotations
+
+import csv
+import hashlib
+import json
+import math
+import os
+import sqlite3
+import time
+from collections import Counter
+from collections.abc import Iterable, Sequence
+from dataclasses import asdict, dataclass, field
+from pathlib import Path
+from typing import Any
+
+import numpy as np
+
+from c2t_reward.captions import cached_parse
+from c2t_reward.judges.base import Judge, Verdict
+from c2t_reward.pairs import ObservationBuffer, PairSet
+from c2t_reward.prompts import Prompt, load_prompt
+from c2t_reward.records import RewardError
+
+#: Version of the store's table layout (kept in its ``meta`` table).
+STORE_VERSION = "1"
+
+#: Format tag of a saved :class:`LabelSet`.
+LABELSET_FORMAT = "c2t-labelset/1"
+
+#: TTC P10 (s) under which a caption's signature says ``low``.
+TEMPLATE_TTC_LOW = 1.5
+
+_COLUMNS = (
+    "key",
+    "pair_key",
+    "prompt_sha256",
+    "prompt_name",
+    "judge",
+    "model_id",
+    "schema_hash",
+    "caption_1",
+    "caption_2",
+    "verdict",
+    "created",
+)
+
+_SCHEMA_SQL = """
+CREATE TABLE IF NOT EXISTS labels (
+    key TEXT PRIMARY KEY,          -- sha256 of the ordered question (see label_key)
+    pair_key TEXT NOT NULL,        -- sha256 of the unordered question: links both orders
+    prompt_sha256 TEXT NOT NULL,
+    prompt_name TEXT NOT NULL,
+    judge TEXT NOT NULL,
+    model_id TEXT NOT NULL,
+    schema_hash TEXT NOT NULL,
+    caption_1 TEXT NOT NULL,
+    caption_2 TEXT NOT NULL,
+    verdict INTEGER NOT NULL CHECK (verdict IN (0, 1, 2)),  -- 0 = undecided
+    created REAL NOT NULL          -- unix time of the answer
+);
+CREATE INDEX IF NOT EXISTS labels_pair_key ON labels (pair_key);
+CREATE TABLE IF NOT EXISTS meta (key TEXT PRIMARY KEY, value TEXT NOT NULL);
+"""
+
+
+class LabelError(RewardError):
+    """A label store, label set or labelling input is invalid (names the file or value)."""
+
+
+def label_key(
+    prompt_sha256: str,
+    judge_name: str,
+    model_id: str,
+    schema_hash: str,
+    caption_1: str,
+    caption_2: str,
+) -> str:
+    """The store key of the ordered question ``(caption_1, caption_2)``: a sha256 hex digest.
+
+    The digest covers the length-prefixed UTF-8 parts ``len:part;`` of (prompt sha256, judge
+    name, model_id, schema hash, caption_1, caption_2).
+    """
+    # Length-prefixed parts: an unambiguous encoding, whatever characters the parts hold.
+    parts = (prompt_sha256, judge_name, model_id, schema_hash, caption_1, caption_2)
+    text = "".join(f"{len(p)}:{p};" for p in parts)
+    return hashlib.sha256(text.encode("utf-8")).hexdigest()
+
+
+def pair_key(
+    prompt_sha256: str,
+    judge_name: str,
+    model_id: str,
+    schema_hash: str,
+    caption_1: str,
+    caption_2: str,
+) -> str:
+    """The key shared by both orders of a question (its captions sorted)."""
+    lo, hi = sorted((caption_1, caption_2))
+    return label_key(prompt_sha256, judge_name, model_id, schema_hash, lo, hi)
+
+
+@dataclass(frozen=True)
+class LabelRow:
+    """One stored label (see the store's columns)."""
+
+    key: str
+    pair_key: str
+    prompt_sha256: str
+    prompt_name: str
+    judge: str
+    model_id: str
+    schema_hash: str
+    caption_1: str
+    caption_2: str
+    verdict: int
+    created: float
+
+
+class LabelStore:
+    """The SQLite label store (WAL mode; safe across processes and kills).
+
+    Args:
+        path: The database file (created with its folder if missing).
+        timeout: Seconds a writer waits for another one's lock before failing.
+
+    Raises:
+        LabelError: The file cannot be opened or is not a label store.
+    """
+
+    def __init__(self, path: str | os.PathLike, *, timeout: float = 60.0) -> None:
+        self.path = Path(path)
+        try:
+            self.path.parent.mkdir(parents=True, exist_ok=True)
+            # isolation_level=None: transactions are explicit (BEGIN IMMEDIATE ... COMMIT)
+            self._db = sqlite3.connect(self.path, timeout=timeout, isolation_level=None)
+            self._db.execute(f"PRAGMA busy_timeout = {int(timeout * 1000)}")
+            mode = self._db.execute("PRAGMA journal_mode = WAL").fetchone()[0]
+            if str(mode).lower() != "wal":
+                raise LabelError(f"{self.path}: cannot switch the label store to WAL mode")
+            # In WAL mode NORMAL loses no committed transaction when the process dies.
+            self._db.execute("PRAGMA synchronous = NORMAL")
+            self._db.executescript(_SCHEMA_SQL)
+            self._db.execute(
+                "INSERT OR IGNORE INTO meta (key, value) VALUES ('store_version', ?)",
+                (STORE_VERSION,),
+            )
+            version = self._db.execute(
+                "SELECT value FROM meta WHERE key = 'store_version'"
+            ).fetchone()[0]
+            columns = [r[1] for r in self._db.execute("PRAGMA table_info(labels)")]
+        except sqlite3.DatabaseError as exc:
+            raise LabelError(f"{self.path}: not a usable label store (SQLite: {exc})") from None
+        except OSError as exc:
+            raise LabelError(f"{self.path}: cannot open the label store: {exc}") from None
+        if version != STORE_VERSION or tuple(columns) != _COLUMNS:
+            raise LabelError(
+                f"{self.path}: label store version {version!r} with columns {columns}, expected "
+                f"version {STORE_VERSION!r}"
+            )
+
+    # ------------------------------------------------------------------ basics
+    def close(self) -> None:
+        """Close the connection."""
+        self._db.close()
+
+    def __enter__(self) -> LabelStore:
+        return self
+
+    def __exit__(self, *exc: object) -> None:
+        self.close()
+
+    def __len__(self) -> int:
+        return int(self._db.execute("SELECT COUNT(*) FROM labels").fetchone()[0])
+
+    def integrity_check(self) -> str:
+        """SQLite's ``PRAGMA integrity_check`` result (``"ok"`` for a sound file)."""
+        return str(self._db.execute("PRAGMA integrity_check").fetchone()[0])
+
+    # ------------------------------------------------------------------ read / write
+    def get_many(self, keys: Sequence[str]) -> dict[str, Verdict]:
+        """The stored verdicts of ``keys`` (keys never asked are absent; undecided -> None)."""
+        out: dict[str, Verdict] = {}
+        keys = list(keys)
+        chunk = 500  # below SQLite's host-parameter limit
+        for i in range(0, len(keys), chunk):
+            part = keys[i : i + chunk]
+            marks = ",".join("?" * len(part))
+            for key, verdict in self._db.execute(
+                f"SELECT key, verdict FROM labels WHERE key IN ({marks})", part
+            ):
+                out[key] = int(verdict) if verdict in (1, 2) else None
+        return out
+
+    def put_many(self, rows: Iterable[LabelRow]) -> int:
+        """Insert labels in one transaction (existing keys are kept); returns rows inserted."""
+        values = [tuple(getattr(r, c) for c in _COLUMNS) for r in rows]
+        if not values:
+            return 0
+        marks = ",".join("?" * len(_COLUMNS))
+        cur = self._db.cursor()
+        cur.execute("BEGIN IMMEDIATE")
+        try:
+            before = self._db.total_changes
+            cur.executemany(
+                f"INSERT OR IGNORE INTO labels ({','.join(_COLUMNS)}) VALUES ({marks})", values
+            )
+            inserted = self._db.total_changes - before
+            cur.execute("COMMIT")
+        except BaseException:
+            cur.execute("ROLLBACK")
+            raise
+        return int(inserted)
+
+    def rows(self) -> list[LabelRow]:
+        """Every stored label, in insertion order."""
+        cols = ",".join(_COLUMNS)
+        return [LabelRow(*r) for r in self._db.execute(f"SELECT {cols} FROM labels ORDER BY rowid")]
+
+    # ------------------------------------------------------------------ export
+    def _table(self) -> Any:
+        import pyarrow as pa
+
+        cols = ",".join(_COLUMNS)
+        data = self._db.execute(f"SELECT {cols} FROM labels ORDER BY rowid").fetchall()
+        arrays = list(zip(*data, strict=True)) if data else [[] for _ in _COLUMNS]
+        types = [pa.string()] * 9 + [pa.int8(), pa.float64()]
+        return pa.table(
+            {c: pa.array(list(a), type=t) for c, a, t in zip(_COLUMNS, arrays, types, strict=True)}
+        )
+
+    def export_parquet(self, path: str | os.PathLike) -> Path:
+        """Write every label to a Parquet file (columns as in the store; verdict 0 = undecided)."""
+        import pyarrow.parquet as pq
+
+        path = Path(path)
+        try:
+            pq.write_table(self._table(), path)
+        except OSError as exc:
+            raise LabelError(f"{path}: cannot write the Parquet export: {exc}") from None
+        return path
+
+    def export_csv(self, path: str | os.PathLike) -> Path:
+        """Write every label to a CSV file with a header row (verdict 0 = undecided)."""
+        path = Path(path)
+        cols = ",".join(_COLUMNS)
+        try:
+            with open(path, "w", newline="", encoding="utf-8") as fh:
+                writer = csv.writer(fh)
+                writer.writerow(_COLUMNS)
+                writer.writerows(self._db.execute(f"SELECT {cols} FROM labels ORDER BY rowid"))
+        except OSError as exc:
+            raise LabelError(f"{path}: cannot write the CSV export: {exc}") from None
+        return path
+
+    # ------------------------------------------------------------------ statistics
+    def statistics(self) -> list[dict[str, Any]]:
+        """Label statistics per (judge, model_id, prompt, schema) over the whole store.
+
+        Each dict: ``judge``, ``model_id``, ``prompt_name``, ``prompt_sha256``, ``schema_hash``,
+        ``questions``, ``answered_rate`` (share answered 1 or 2), ``share_1`` (share of 1 among
+        answered), ``both_orders`` (questions whose reverse is stored too, counted as pairs),
+        ``decisive`` (such pairs whose answers agree), ``order_agreement`` (decisive / pairs
+        answered in both orders).
+        """
+        groups = self._db.execute(
+            """
+            SELECT judge, model_id, prompt_name, prompt_sha256, schema_hash, COUNT(*),
+                   SUM(verdict > 0), SUM(verdict = 1)
+            FROM labels GROUP BY judge, model_id, prompt_sha256, prompt_name, schema_hash
+            ORDER BY judge, model_id, prompt_name
+            """
+        ).fetchall()
+        pairs = self._db.execute(
+            """
+            SELECT judge, model_id, prompt_sha256, schema_hash, COUNT(*),
+                   SUM(both_answered), SUM(agree)
+            FROM (
+                SELECT judge, model_id, prompt_sha256, schema_hash,
+                       MIN(verdict) > 0 AS both_answered,
+                       (MIN(verdict) > 0 AND SUM(verdict) = 3) AS agree
+                FROM labels GROUP BY pair_key HAVING COUNT(*) = 2
+            ) GROUP BY judge, model_id, prompt_sha256, schema_hash
+            """
+        ).fetchall()
+        by_group = {tuple(r[:4]): r[4:] for r in pairs}
+        out = []
+        for judge, model_id, pname, psha, schema, n, answered, ones in groups:
+            n_pairs, both, agree = by_group.get((judge, model_id, psha, schema), (0, 0, 0))
+            answered = int(answered or 0)
+            out.append(
+                {
+                    "judge": judge,
+                    "model_id": model_id,
+                    "prompt_name": pname,
+                    "prompt_sha256": psha,
+                    "schema_hash": schema,
+                    "questions": int(n),
+                    "answered_rate": answered / n if n else math.nan,
+                    "share_1": int(ones or 0) / answered if answered else math.nan,
+                    "both_orders": int(n_pairs),
+                    "decisive": int(agree or 0),
+                    "order_agreement": int(agree or 0) / int(both) if both else math.nan,
+                }
+            )
+        return out
+
+
+# ---------------------------------------------------------------------------- templates
+def caption_signature(caption: str | dict[str, Any]) -> str:
+    """The coarse rendering signature of one caption (see the module docstring)."""
+    c = cached_parse(caption) if isinstance(caption, str) else caption
+    ttc = c["ttc_p10"]
+    ttc_state = "none" if math.isnan(ttc) else ("low" if ttc < TEMPLATE_TTC_LOW else "ok")
+    queued = sum(1 for q in c["queue"] if q > 0)
+    return (
+        f"phase={int(c['phase'])};queued={queued};ttc={ttc_state};"
+        f"red={'yes' if c['red_light_risk'] else 'no'};"
+        f"harsh={'yes' if c['harsh_brakes'] > 0 else 'no'};"
+        f"near={'none' if math.isnan(c['near_speed']) else 'yes'}"
+    )
+
+
+def pair_template(signature_1: str, signature_2: str) -> str:
+    """The template of a caption pair: its two signatures, unordered."""
+    lo, hi = sorted((signature_1, signature_2))
+    return f"{lo} | {hi}"
+
+
+def template_weights(templates: Sequence[str]) -> np.ndarray:
+    """``w ∝ 1 / nu(template)``, normalised to mean 1 (``float64[len(templates)]``)."""
+    if len(templates) == 0:
+        return np.zeros(0)
+    counts = Counter(templates)
+    w = np.array([1.0 / counts[t] for t in templates])
+    return w / w.mean()
+
+
+# ---------------------------------------------------------------------------- label sets
+@dataclass
+class LabelStats:
+    """Statistics of one labelling run (see the module docstring).
+
+    Attributes:
+        judge: Judge name.
+        model_id: Judge model id.
+        prompt: Prompt name.
+        pairs: Pairs labelled.
+        questions: Distinct ordered questions.
+        asked: Questions asked in this run (the others came from the store).
+        cached: Questions found in the store.
+        decisive: Decisive pairs.
+        decisive_rate: ``decisive / pairs``.
+        order_agreement: Among pairs answered 1 or 2 in both orders, the share that agree
+            (NaN with one order or no such pair).
+        balance: Share of answer 1 among the first-order answers 1 or 2 (NaN if none).
+        answered_rate: Share of the questions answered 1 or 2.
+        both_orders: Whether both orders were asked.
+    """
+
+    judge: str
+    model_id: str
+    prompt: str
+    pairs: int
+    questions: int
+    asked: int
+    cached: int
+    decisive: int
+    decisive_rate: float
+    order_agreement: float
+    balance: float
+    answered_rate: float
+    both_orders: bool
+
+
+def _labelset_arrays() -> tuple[str, ...]:
+    return (
+        "a_idx",
+        "b_idx",
+        "label",
+        "weight",
+        "template",
+        "pair_a",
+        "pair_b",
+        "verdict_1",
+        "verdict_2",
+        "metadata",
+    )
+
+
+@dataclass
+class LabelSet:
+    """The decisive preferences D_pref over an observation buffer, ready for a scorer.
+
+    Attributes:
+        a_idx: ``int64[m]`` buffer index of observation a (caption 1 in the first order).
+        b_idx: ``int64[m]`` buffer index of observation b.
+        label: ``int8[m]``: 1 if a is preferred, 2 if b is.
+        weight: ``float64[m]`` template-frequency weight (mean 1).
+        template: ``str[m]`` the pair's template.
+        pair_a: ``int64[n]`` every labelled pair's a (decisive or not).
+        pair_b: ``int64[n]`` every labelled pair's b.
+        verdict_1: ``int8[n]`` answer to ``(c_a, c_b)``: 1, 2 or 0 (undecided).
+        verdict_2: ``int8[n]`` answer to ``(c_b, c_a)`` (0 when not asked or undecided).
+        metadata: Prompt, judge, schema, buffer and pairing facts, and the statistics.
+    """
+
+    a_idx: np.ndarray
+    b_idx: np.ndarray
+    label: np.ndarray
+    weight: np.ndarray
+    template: np.ndarray
+    pair_a: np.ndarray
+    pair_b: np.ndarray
+    verdict_1: np.ndarray
+    verdict_2: np.ndarray
+    metadata: dict[str, Any] = field(default_factory=dict)
+
+    def __len__(self) -> int:
+        return len(self.a_idx)
+
+    @property
+    def preferred(self) -> np.ndarray:
+        """``int64[m]`` buffer index of the preferred observation of each decisive pair."""
+        return np.where(self.label == 1, self.a_idx, self.b_idx)
+
+    @property
+    def rejected(self) -> np.ndarray:
+        """``int64[m]`` buffer index of the other observation."""
+        return np.where(self.label == 1, self.b_idx, self.a_idx)
+
+    @property
+    def stats(self) -> LabelStats | None:
+        """The statistics of the run that made the set (``None`` if unknown)."""
+        s = self.metadata.get("stats")
+        return LabelStats(**s) if isinstance(s, dict) else None
+
+    def save(self, path: str | os.PathLike) -> Path:
+        """Write the set to an ``.npz`` (temporary file, then renamed).
+
+        Raises:
+            LabelError: The file cannot be written.
+        """
+        path = Path(path)
+        tmp = path.with_name(f"{path.name}.{os.getpid()}.tmp")
+        arrays = {k: getattr(self, k) for k in _labelset_arrays() if k != "metadata"}
+        meta = dict(self.metadata, format=LABELSET_FORMAT)
+        try:
+            with open(tmp, "wb") as fh:
+                np.savez_compressed(fh, **arrays, metadata=np.asarray(json.dumps(meta)))
+            os.replace(tmp, path)
+        except OSError as exc:
+            tmp.unlink(missing_ok=True)
+            raise LabelError(f"{path}: cannot write the label set: {exc.strerror or exc}") from None
+        return path
+
+    @classmethod
+    def load(cls, path: str | os.PathLike) -> LabelSet:
+        """Read a set written by :meth:`save`.
+
+        Raises:
+            LabelError: The file is missing, not a label set, or inconsistent.
+        """
+        path = Path(path)
+        if not path.is_file():
+            raise LabelError(f"{path}: no such label-set file")
+        try:
+            with np.load(path, allow_pickle=False) as npz:
+                missing = [k for k in _labelset_arrays() if k not in npz.files]
+                if missing:
+                    raise LabelError(f"{path}: not a label set: lacks {', '.join(missing)}")
+                arrays = {k: npz[k] for k in _labelset_arrays()}
+            meta = json.loads(str(arrays.pop("metadata")))
+        except (OSError, ValueError, EOFError) as exc:
+            raise LabelError(f"{path}: not a readable label set: {exc}") from None
+        if not isinstance(meta, dict) or meta.get("format") != LABELSET_FORMAT:
+            raise LabelError(f"{path}: not a label set of format {LABELSET_FORMAT!r}")
+        m = len(arrays["a_idx"])
+        n = len(arrays["pair_a"])
+        bad = [k for k in ("b_idx", "label", "weight", "template") if len(arrays[k]) != m]
+        bad += [k for k in ("pair_b", "verdict_1", "verdict_2") if len(arrays[k]) != n]
+        if bad:
+            raise LabelError(f"{path}: label-set arrays of inconsistent length: {', '.join(bad)}")
+        if m and not np.isin(arrays["label"], (1, 2)).all():
+            raise LabelError(f"{path}: labels must be 1 or 2")
+        return cls(**arrays, metadata=meta)
+
+
+def _verdict_code(value: Any, judge: Judge) -> int:
+    if value is None:
+        return 0
+    if isinstance(value, int | np.integer) and int(value) in (1, 2):
+        return int(value)
+    raise LabelError(f"judge {judge.name!r} answered {value!r}; a verdict is 1, 2 or None")
+
+
+def label_pairs(
+    buffer: ObservationBuffer,
+    pairs: PairSet,
+    judge: Judge,
+    prompt: Prompt | str,
+    store: LabelStore | str | os.PathLike,
+    both_orders: bool = True,
+    progress: bool = True,
+    *,
+    batch_size: int = 32,
+) -> LabelSet:
+    """Label ``pairs`` with ``judge`` under ``prompt``, through the store (resumable).
+
+    Args:
+        buffer: The observation buffer the pairs index.
+        pairs: The sampled pairs.
+        judge: The judge.
+        prompt: A :class:`Prompt`, or a prompt name or file for :func:`load_prompt`.
+        store: A :class:`LabelStore` or its file.
+        both_orders: Ask every pair in both orders (a label is decisive only if they agree).
+        progress: Show a tqdm bar on stderr.
+        batch_size: Questions per ``judge_many`` call and per store transaction.
+
+    Returns:
+        The :class:`LabelSet` (decisive pairs, template weights, all answers and statistics).
+
+    Raises:
+        LabelError: Pairs outside the buffer, a bad batch size or a bad judge answer.
+    """
+    if not (isinstance(batch_size, int) and batch_size >= 1):
+        raise LabelError(f"batch_size: expected an integer >= 1, got {batch_size!r}")
+    prompt = prompt if isinstance(prompt, Prompt) else load_prompt(prompt)
+    own_store = not isinstance(store, LabelStore)
+    store = LabelStore(store) if own_store else store
+    try:
+        a = np.asarray(pairs.a, dtype=np.int64)
+        b = np.asarray(pairs.b, dtype=np.int64)
+        n = len(buffer)
+        if len(a) and (min(a.min(), b.min()) < 0 or max(a.max(), b.max()) >= n):
+            raise LabelError(f"pairs index observations outside the buffer (size {n})")
+        schema = buffer.schema_hash
+        ident = (prompt.sha256, judge.name, judge.model_id, schema)
+        cap = buffer.captions
+        questions: dict[str, tuple[str, str]] = {}
+        first_keys, second_keys = [], []
+        for i, j in zip(a.tolist(), b.tolist(), strict=True):
+            ca, cb = str(cap[i]), str(cap[j])
+            k1 = label_key(*ident, ca, cb)
+            questions.setdefault(k1, (ca, cb))
+            first_keys.append(k1)
+            if both_orders:
+                k2 = label_key(*ident, cb, ca)
+                questions.setdefault(k2, (cb, ca))
+                second_keys.append(k2)
+        known = store.get_many(list(questions))
+        todo = [k for k in questions if k not in known]
+        bar = None
+        if progress and todo:
+            from tqdm import tqdm
+
+            bar = tqdm(total=len(todo), unit="q", desc=f"label ({judge.name})", leave=False)
+        try:
+            for start in range(0, len(todo), batch_size):
+                keys = todo[start : start + batch_size]
+                batch = [questions[k] for k in keys]
+                answers = judge.judge_many(prompt.text, batch)
+                if len(answers) != len(batch):
+                    raise LabelError(
+                        f"judge {judge.name!r} gave {len(answers)} answers to {len(batch)} "
+                        "questions"
+                    )
+                now = time.time()
+                rows = []
+                for key, (c1, c2), v in zip(keys, batch, answers, strict=True):
+                    code = _verdict_code(v, judge)
+                    rows.append(
+                        LabelRow(
+                            key=key,
+                            pair_key=pair_key(*ident, c1, c2),
+                            prompt_sha256=prompt.sha256,
+                            prompt_name=prompt.name,
+                            judge=judge.name,
+                            model_id=judge.model_id,
+                            schema_hash=schema,
+                            caption_1=c1,
+                            caption_2=c2,
+                            verdict=code,
+                            created=now,
+                        )
+                    )
+                store.put_many(rows)
+                if bar is not None:
+                    bar.update(len(keys))
+        finally:
+            if bar is not None:
+                bar.close()
+        # Another process may have answered first: the store's answer is the one that counts.
+        final = store.get_many(list(questions))
+    finally:
+        if own_store:
+            store.close()
+
+    v1 = np.array([final.get(k) or 0 for k in first_keys], dtype=np.int8)
+    if both_orders:
+        v2 = np.array([final.get(k) or 0 for k in second_keys], dtype=np.int8)
+        decisive = (v1 > 0) & (v2 > 0) & (v1 + v2 == 3)
+        both = (v1 > 0) & (v2 > 0)
+        agreement = float(decisive.sum() / both.sum()) if both.any() else math.nan
+    else:
+        v2 = np.zeros(len(v1), dtype=np.int8)
+        decisive = v1 > 0
+        agreement = math.nan
+    answered_first = v1 > 0
+    balance = float((v1[answered_first] == 1).mean()) if answered_first.any() else math.nan
+    answered_all = sum(1 for k in questions if final.get(k) is not None)
+    idx = np.flatnonzero(decisive)
+    signatures: dict[int, str] = {}
+
+    def signature(i: int) -> str:
+        if i not in signatures:
+            signatures[i] = caption_signature(str(cap[i]))
+        return signatures[i]
+
+    templates = [pair_template(signature(int(a[k])), signature(int(b[k]))) for k in idx]
+    stats = LabelStats(
+        judge=judge.name,
+        model_id=judge.model_id,
+        prompt=prompt.name,
+        pairs=len(a),
+        questions=len(questions),
+        asked=len(todo),
+        cached=len(questions) - len(todo),
+        decisive=len(idx),
+        decisive_rate=len(idx) / len(a) if len(a) else math.nan,
+        order_agreement=agreement,
+        balance=balance,
+        answered_rate=answered_all / len(questions) if questions else math.nan,
+        both_orders=bool(both_orders),
+    )
+    meta = {
+        "format": LABELSET_FORMAT,
+        "prompt": prompt.name,
+        "prompt_sha256": prompt.sha256,
+        "prompt_focus": prompt.focus,
+        "judge": judge.name,
+        "model_id": judge.model_id,
+        "schema_hash": schema,
+        "buffer": {
+            k: buffer.metadata.get(k)
+            for k in ("scenario", "controller", "episodes", "seconds", "seeds", "created")
+        },
+        "n_observations": len(buffer),
+        "pairs": pairs.describe(),
+        "stats": asdict(stats),
+    }
+    return LabelSet(
+        a_idx=a[idx],
+        b_idx=b[idx],
+        label=v1[idx].astype(np.int8),
+        weight=template_weights(templates),
+        template=np.asarray(templates, dtype=str),
+        pair_a=a,
+        pair_b=b,
+        verdict_1=v1,
+        verdict_2=v2,
+        metadata=meta,
+    )
+
+
+__all__ = [
+    "LABELSET_FORMAT",
+    "STORE_VERSION",
+    "TEMPLATE_TTC_LOW",
+    "LabelError",
+    "LabelRow",
+    "LabelSet",
+    "LabelStats",
+    "LabelStore",
+    "caption_signature",
+    "label_key",
+    "label_pairs",
+    "pair_key",
+    "pair_template",
+    "template_weights",
+]

@@ -1,0 +1,253 @@
+"""Collection on the engine, the record protocol against the env, and the command line."""
+
+from __future__ import annotations
+
+import argparse
+import ast
+import subprocess
+import sys
+from pathlib import Path
+
+import numpy as np
+import pytest
+
+from c2t_reward import cli
+from c2t_reward.captions import SCHEMA_HASH, SCHEMA_VERSION, render_captions
+from c2t_reward.collect import CollectError, collect
+from c2t_reward.labels import LabelSet
+from c2t_reward.pairs import ObservationBuffer
+from c2t_reward.records import RECORD_FIELDS
+
+PACKAGE = Path(__file__).resolve().parents[2] / "c2t_reward"
+
+#: The modules of this layer's Stage 1 and 2 front end (the record-protocol rule is checked on
+#: them; see the report about the other modules).
+MODULES = (
+    "records.py",
+    "captions.py",
+    "pairs.py",
+    "labels.py",
+    "prompts.py",
+    "judges/rubric.py",
+    "cli.py",
+    "collect.py",
+)
+
+
+@pytest.fixture(scope="module")
+def grid_buffer() -> ObservationBuffer:
+    return collect("grid_3x4", "maxpressure", episodes=2, seed=3, seconds=600)
+
+
+def test_collect_grid(grid_buffer: ObservationBuffer) -> None:
+    buf = grid_buffer
+    meta = buf.metadata
+    assert meta["scenario"] == "grid_3x4" and meta["controller"] == "maxpressure"
+    assert meta["seeds"] == [3, 4] and meta["episodes"] == 2 and meta["seconds"] == 600
+    assert meta["n_signals"] == 12 and len(meta["signal_ids"]) == 12
+    assert meta["schema_version"] == SCHEMA_VERSION and meta["schema_hash"] == SCHEMA_HASH
+    assert meta["c2t_version"] and meta["created"].endswith("+00:00")
+    assert set(np.unique(buf.episode)) == {0, 1}
+    assert set(np.unique(buf.junction)) == set(range(12))
+    np.testing.assert_array_equal(buf.junction, buf.records["signal"])
+    np.testing.assert_array_equal(buf.time, buf.records["time"])
+    assert list(buf.captions) == render_captions(buf.records)
+    # decision points: never the empty interval at time 0; 30 s (keep) or 35 s (switch) apart
+    assert buf.time.min() >= 30 and buf.time.max() <= 600
+    for ep in (0, 1):
+        for j in range(12):
+            t = buf.time[(buf.episode == ep) & (buf.junction == j)]
+            assert len(t) >= 15
+            assert set(np.diff(t).tolist()) <= {30.0, 35.0}
+    assert (buf.records["throughput"] >= 0).all() and (buf.records["queue"] >= 0).all()
+    assert buf.records["throughput"].sum() > 0
+
+
+def test_collect_resets_each_interval() -> None:
+    """Each stored record covers its own interval only: the twin never resets and differences
+    cumulative counts between a signal's decision points."""
+    from c2t_env.controllers import make_controller, run_controller
+    from c2t_env.engine import Engine
+    from c2t_env.metrics import intersection_records
+    from c2t_env.scenarios import get_scenario
+
+    buf = collect("grid_3x4", "fixedtime", episodes=1, seed=0, seconds=300)
+    engine = Engine(get_scenario("grid_3x4"), seed=0)
+    cumulative: dict[int, list[tuple[float, float, float]]] = {j: [] for j in range(12)}
+
+    def on_decision(eng, due) -> None:
+        rec = intersection_records(eng)
+        for j in np.flatnonzero(due):
+            cumulative[j].append((eng.time, rec["throughput"][j], rec["harsh_brakes"][j]))
+
+    run_controller(engine, make_controller("fixedtime"), 300, on_decision=on_decision)
+    for j in range(12):
+        rows = buf.records[buf.junction == j]
+        times, through, harsh = (np.array(c) for c in zip(*cumulative[j], strict=True))
+        assert times[0] == 0.0
+        np.testing.assert_array_equal(rows["time"], times[1:])
+        np.testing.assert_array_equal(rows["throughput"], np.diff(through))
+        np.testing.assert_array_equal(rows["harsh_brakes"], np.diff(harsh))
+
+
+def test_random_controller_episodes_differ() -> None:
+    buf = collect("grid_3x4", "random", episodes=2, seed=0, seconds=300)
+    phases = [buf.records["phase"][buf.episode == ep] for ep in (0, 1)]
+    n = min(len(p) for p in phases)
+    assert not np.array_equal(phases[0][:n], phases[1][:n])
+    again = collect("grid_3x4", "random", episodes=2, seed=0, seconds=300)
+    assert (again.captions == buf.captions).all()
+
+
+@pytest.mark.parametrize(
+    ("kwargs", "match"),
+    [
+        ({"controller": "ppo"}, "unknown controller 'ppo'"),
+        ({"controller": "runs/policy.pt"}, "checkpoint comes with the recipes"),
+        ({"episodes": 0}, "episodes"),
+        ({"seconds": -5}, "seconds"),
+        ({"scenario": "atlantis"}, "atlantis"),
+    ],
+)
+def test_collect_errors(kwargs, match) -> None:
+    args = {"scenario": "grid_3x4", "controller": "maxpressure", "seconds": 60} | kwargs
+    with pytest.raises(CollectError, match=match):
+        collect(**args)
+
+
+@pytest.mark.data
+def test_collect_jinan(data_dir) -> None:
+    buf = collect("jinan_1", "maxpressure", episodes=1, seconds=300)
+    assert buf.metadata["n_signals"] == 12 and len(buf) > 0
+
+
+# ----------------------------------------------------------------------------- protocol
+def test_record_protocol_matches_the_env() -> None:
+    from c2t_env.metrics import RECORD_DTYPE as ENV_DTYPE
+
+    for field in RECORD_FIELDS:
+        assert field.name in ENV_DTYPE.names, field.name
+        sub = ENV_DTYPE.fields[field.name][0]
+        base, shape = (sub.base, sub.shape) if sub.subdtype is not None else (sub, ())
+        assert tuple(shape) == field.shape, field.name
+        assert base.kind in field.kind, field.name
+
+
+def _imports_of(path: Path) -> list[tuple[str, bool]]:
+    """(module, at module level?) for every import in a file."""
+    tree = ast.parse(path.read_text(encoding="utf-8"))
+    top = set(map(id, tree.body))
+    out = []
+    for node in ast.walk(tree):
+        if isinstance(node, ast.Import):
+            out += [(a.name, id(node) in top) for a in node.names]
+        elif isinstance(node, ast.ImportFrom) and node.module:
+            out.append((node.module, id(node) in top))
+    return out
+
+
+@pytest.mark.parametrize("module", MODULES)
+def test_only_collect_imports_the_env_and_only_lazily(module: str) -> None:
+    env_imports = [
+        (m, top) for m, top in _imports_of(PACKAGE / module) if m.split(".")[0] == "c2t_env"
+    ]
+    if module == "collect.py":
+        assert env_imports and not any(top for _, top in env_imports)
+    else:
+        assert env_imports == []
+
+
+def test_reward_modules_import_without_the_env() -> None:
+    code = (
+        "import sys; sys.modules['c2t_env'] = None\n"  # any import of c2t_env now fails
+        "import c2t_reward.records, c2t_reward.captions, c2t_reward.pairs, c2t_reward.labels\n"
+        "import c2t_reward.prompts, c2t_reward.judges.rubric, c2t_reward.cli, c2t_reward.collect\n"
+        "from c2t_reward.records import random_records\n"
+        "from c2t_reward.pairs import ObservationBuffer, sample_pairs\n"
+        "buf = ObservationBuffer.from_records(random_records(30))\n"
+        "print(len(sample_pairs(buf, 10)))\n"
+    )
+    done = subprocess.run([sys.executable, "-c", code], capture_output=True, text=True, timeout=60)
+    assert done.returncode == 0, done.stderr
+    assert done.stdout.strip() == "10"
+
+
+# ----------------------------------------------------------------------------- command line
+def test_register_adds_the_commands() -> None:
+    parser = argparse.ArgumentParser(prog="c2t")
+    cli.register(parser.add_subparsers(dest="command"))
+    args = parser.parse_args(["label", "--buffer", "b.npz", "--judge", "rubric"])
+    assert args.command == "label" and args.pairs == 2000 and callable(args.handler)
+    args = parser.parse_args(["collect", "--episodes", "2"])
+    assert args.scenario == "grid_3x4" and args.controller == "maxpressure"
+
+
+def test_cli_collect_then_label(tmp_path, capsys) -> None:
+    buf_path = tmp_path / "buffer.npz"
+    code = cli.main(
+        ["collect", "--scenario", "grid_3x4", "--seconds", "300", "--out", str(buf_path), "--quiet"]
+    )
+    assert code == 0 and buf_path.is_file()
+    assert "records" in capsys.readouterr().out
+    db = tmp_path / "labels.sqlite"
+    code = cli.main(
+        ["label", "--buffer", str(buf_path), "--pairs", "50", "--db", str(db), "--quiet"]
+    )
+    out = capsys.readouterr().out
+    assert code == 0, out
+    for row in ("decisive rate", "order agreement", "balance", "decisive labels"):
+        assert row in out
+    labels = LabelSet.load(tmp_path / "labels.default.rubric.labelset.npz")
+    assert labels.stats.pairs == 50 and labels.metadata["judge"] == "rubric"
+    # a rerun asks nothing new, and exports the store
+    argv = ["label", "--buffer", str(buf_path), "--pairs", "50", "--db", str(db)]
+    parquet, csv = tmp_path / "all.parquet", tmp_path / "all.csv"
+    assert cli.main([*argv, "--export", str(parquet), "--export", str(csv)]) == 0
+    assert "0 / 100" in capsys.readouterr().out
+    assert parquet.stat().st_size > 0 and len(csv.read_text().splitlines()) == 101
+    # judge options reach the judge (another margin: another model id, new questions)
+    assert cli.main([*argv, "--judge-option", "margin=0.3", "--quiet"]) == 0
+    out = capsys.readouterr().out
+    assert "100 / 0" in out and "margin=0.3" in out
+
+
+@pytest.mark.parametrize(
+    ("argv", "match"),
+    [
+        (["label", "--buffer", "missing.npz"], "missing.npz: no such observation-buffer file"),
+        (["collect", "--scenario", "atlantis", "--seconds", "60"], "atlantis"),
+        (["collect", "--controller", "ckpt/policy.pt"], "recipes"),
+    ],
+)
+def test_cli_user_errors_exit_2(argv, match, tmp_path, capsys) -> None:
+    assert cli.main([*argv, "--quiet"]) == 2
+    err = capsys.readouterr().err
+    assert err.startswith("error: ") and match in err and "Traceback" not in err
+
+
+def test_cli_bad_options_exit_2(tmp_path, capsys) -> None:
+    buf = collect("grid_3x4", seconds=120)
+    path = buf.save(tmp_path / "b.npz")
+    for extra, match in (
+        (["--delta1", "100", "--delta2", "10"], "delta1 <= delta2"),
+        (["--prompt", "nosuch"], "unknown prompt"),
+        (["--pairs", "100000"], "fewer than the 100000"),
+        (["--export", "x.json"], "expected a .parquet or .csv"),
+        (["--judge-option", "margin"], "KEY=VALUE"),
+        (["--judge-option", "colour=red"], "colour"),
+    ):
+        argv = ["label", "--buffer", str(path), "--db", str(tmp_path / "l.sqlite"), *extra]
+        assert cli.main(argv) == 2
+        err = capsys.readouterr().err
+        assert match in err and "Traceback" not in err
+
+
+def test_cli_standalone_module(tmp_path) -> None:
+    done = subprocess.run(
+        [sys.executable, "-m", "c2t_reward.cli", "label", "--buffer", str(tmp_path / "x.npz")],
+        capture_output=True,
+        text=True,
+        timeout=60,
+    )
+    assert done.returncode == 2
+    assert "no such observation-buffer file" in done.stderr and "Traceback" not in done.stderr
