@@ -16,8 +16,10 @@ $(STAMP): pyproject.toml
 	CMAKE_ARGS="-DGGML_NATIVE=OFF" $(PY) -m pip install --quiet -e ".[dev,llm,sumo]" "torch==2.13.0"
 	touch $(STAMP)
 
+# The main job on the embedded default scenario (no dataset needed): collect -> captions -> pairs
+# -> rubric labels -> scorer -> MAPPO ext and c2t -> comparison with FixedTime and MaxPressure.
 demo: $(STAMP)
-	$(VENV)/bin/c2t simulate --scenario grid_3x4 --controller maxpressure --seconds 3600
+	$(VENV)/bin/c2t pipeline --scenario grid_3x4 --budget demo --out outputs/demo
 
 test: $(STAMP)
 	$(VENV)/bin/ruff check .

@@ -76,27 +76,41 @@ def make_reward_wrapper(par_env, reward_cfg: RewardConfig | DictConfig, total_fr
         raise RecipeError(f"reward.name must be 'ext' or 'c2t', got {reward_cfg.name!r}")
     if not reward_cfg.scorer:
         raise RecipeError("reward=c2t needs reward.scorer=<path of a scorer from c2t fit-scorer>")
-    from c2t_reward.schedules import make_schedule
+    from c2t_reward.schedules import (
+        ConstantSchedule,
+        LinearWarmup,
+        PerformanceGated,
+        WarmupDecay,
+    )
     from c2t_reward.scorer import Scorer
     from c2t_reward.wrapper import C2TReward, SafetyMask
 
-    scorer = Scorer.load(reward_cfg.scorer)
-    schedule = make_schedule(
-        reward_cfg.schedule,
-        lambda_max=reward_cfg.lambda_max,
-        warmup_frames=max(1, int(reward_cfg.warmup_frac * total_frames)),
-        total_frames=total_frames,
-    )
+    warmup = max(1, int(reward_cfg.warmup_frac * total_frames))
+    lam = float(reward_cfg.lambda_max)
+    schedules = {
+        "constant": lambda: ConstantSchedule(lam),
+        "warmup": lambda: LinearWarmup(lambda_max=lam, warmup=warmup),
+        "warmup_decay": lambda: WarmupDecay(
+            lambda_max=lam, warmup=warmup, decay=max(1, total_frames - warmup)
+        ),
+        "gated": lambda: PerformanceGated(lambda_max=lam, ramp=warmup),
+    }
+    if reward_cfg.schedule not in schedules:
+        raise RecipeError(
+            f"reward.schedule must be one of {', '.join(schedules)}, got {reward_cfg.schedule!r}"
+        )
+    scorer = Scorer.load(reward_cfg.scorer) if reward_cfg.use_intrinsic else None
     wrapper = C2TReward(
         par_env,
         scorer,
-        mask=SafetyMask(ttc_min=reward_cfg.ttc_min, a_max=reward_cfg.a_max),
+        mask=SafetyMask(ttc_min=reward_cfg.ttc_min, a_max=reward_cfg.a_max)
+        if reward_cfg.use_mask
+        else None,
         kappa_unsafe=reward_cfg.kappa_unsafe,
-        schedule=schedule,
+        schedule=schedules[reward_cfg.schedule](),
         normalize=reward_cfg.normalize,
         clip=reward_cfg.clip,
-        use_mask=reward_cfg.use_mask,
-        use_intrinsic=reward_cfg.use_intrinsic,
+        intrinsic=bool(reward_cfg.use_intrinsic),
     )
     return wrapper, wrapper
 
@@ -453,8 +467,11 @@ def train(cfg: DictConfig, out_dir: str | Path | None = None) -> TrainResult:
         metrics["charts/SPS"] = batch.numel() / max(time.perf_counter() - t_iter, 1e-9)
         metrics["charts/iteration"] = it
         if wrapper is not None:
-            for k, v in wrapper.stream_stats().items():
-                metrics[f"c2t/{k}"] = float(v)
+            metrics["c2t/lambda"] = float(wrapper.lam)
+            infos = batch["next", GROUP, "info"]
+            for k in infos.keys():  # noqa: SIM118 - a TensorDict, not a dict
+                if isinstance(k, str) and k.startswith("c2t"):
+                    metrics[f"c2t/{k.split('/', 1)[-1]}_mean"] = float(infos[k].float().mean())
         last = it == int(exp.iterations) - 1
         if (exp.eval_every and (it + 1) % int(exp.eval_every) == 0) or last:
             ev = evaluate_policy(policy, cfg, eval_seeds)

@@ -1,0 +1,480 @@
+"""The main job, end to end: collect -> captions -> pairs -> labels -> scorer -> MAPPO -> tables.
+
+``c2t pipeline`` (and ``make demo``) runs, on one scenario (default: the embedded ``grid_3x4``):
+
+1. **collect**: 1-hour episodes under Random, FixedTime and MaxPressure; every decision point's
+   intersection record and its caption go into an observation buffer;
+2. **label**: caption pairs sampled by congestion contrast, safety contrast and short time shifts,
+   labelled in both orders by the judge (default: the deterministic rubric) through the SQLite
+   label store; decisive labels with template-frequency weights;
+3. **scorer**: a Bradley-Terry scorer r_phi (caption tokens + numerics) fit on the labels;
+4. **train**: MAPPO with the external reward only (``ext``) and with the C2T mix (``c2t``);
+5. **evaluate**: both policies beside FixedTime and MaxPressure on the same env protocol.
+
+It prints the comparison table, writes ``results.json`` and ``curves.png`` (eval ATT and TTC P10
+versus frames for both rewards) into the output folder and says where they went. Every stage is
+cached under ``<out>/cache/`` by a hash of its inputs (and of the stages before it), so a rerun
+skips work already done, and a killed run resumes at the stage it was in.
+"""
+
+from __future__ import annotations
+
+import argparse
+import hashlib
+import json
+import math
+import shutil
+import sys
+import time
+from dataclasses import asdict, dataclass
+from pathlib import Path
+from typing import Any
+
+from recipes.mappo import EVAL_KEYS, evaluate_controller
+
+CONF = Path(__file__).resolve().parents[1] / "conf"
+
+
+@dataclass(frozen=True)
+class Budget:
+    """How much work each stage does."""
+
+    seconds: float  # episode length (s) for collection, training and evaluation
+    collect_controllers: tuple[str, ...]  # one collection episode per controller
+    n_pairs: int  # caption pairs to label
+    scorer_epochs: int  # most scorer epochs (early stopping may end sooner)
+    iterations: int  # PPO iterations per reward
+    sample_size: int  # env steps per iteration (rounded up to whole episodes)
+    eval_every: int  # evaluate the policy every N iterations (learning curve)
+    eval_seeds: tuple[int, ...]  # env seeds of the evaluations
+
+
+BUDGETS: dict[str, Budget] = {
+    # make demo: about 5 minutes on 2 cores for grid_3x4
+    "demo": Budget(3600.0, ("random", "fixedtime", "maxpressure"), 2000, 40, 12, 1200, 3, (0,)),
+    # the CI test of the whole pipeline
+    "tiny": Budget(300.0, ("random", "maxpressure"), 200, 5, 2, 20, 1, (0,)),
+    # a longer run (about 30 min per reward on grid_3x4)
+    "full": Budget(3600.0, ("random", "fixedtime", "maxpressure"), 6000, 60, 100, 3000, 10, (0,)),
+}
+
+
+class PipelineError(ValueError):
+    """A pipeline option that cannot be used (the message names it)."""
+
+
+def _digest(*parts: Any) -> str:
+    blob = json.dumps(parts, sort_keys=True, default=str).encode()
+    return hashlib.sha256(blob).hexdigest()[:16]
+
+
+class Stage:
+    """A cached stage folder: ``<cache>/<name>-<key>/`` with ``done.json`` once complete."""
+
+    def __init__(self, cache: Path, name: str, key: str) -> None:
+        self.name = name
+        self.key = key
+        self.dir = cache / f"{name}-{key}"
+
+    @property
+    def done(self) -> bool:
+        """True when the stage finished before (its outputs can be reused)."""
+        return (self.dir / "done.json").exists()
+
+    def start(self) -> Path:
+        """A clean folder for a (re)run of the stage."""
+        if self.dir.exists():
+            shutil.rmtree(self.dir)
+        self.dir.mkdir(parents=True)
+        return self.dir
+
+    def finish(self, info: dict) -> dict:
+        """Mark the stage complete with ``info`` (written atomically)."""
+        tmp = self.dir / "done.json.tmp"
+        tmp.write_text(json.dumps(info, indent=2, default=float))
+        tmp.replace(self.dir / "done.json")
+        return info
+
+    def info(self) -> dict:
+        """What :meth:`finish` recorded."""
+        return json.loads((self.dir / "done.json").read_text())
+
+
+def _compose(overrides: list[str]):
+    from hydra import compose, initialize_config_dir
+
+    from recipes.config import register_configs
+
+    register_configs()
+    with initialize_config_dir(config_dir=str(CONF), version_base="1.3"):
+        return compose(config_name="config", overrides=overrides)
+
+
+def run_pipeline(
+    out_dir: str | Path = "outputs/pipeline",
+    *,
+    scenario: str = "grid_3x4",
+    budget: str | Budget = "demo",
+    seed: int = 0,
+    judge: str = "rubric",
+    prompt: str = "default",
+    progress: bool = True,
+    log=print,
+) -> dict:
+    """Run (or resume) the whole pipeline; returns the results written to ``results.json``."""
+    from c2t_reward.collect import c2t_version, collect
+    from c2t_reward.judges import make_judge
+    from c2t_reward.labels import LabelSet, LabelStore, label_pairs
+    from c2t_reward.pairs import ObservationBuffer, PairConfig, sample_pairs
+    from c2t_reward.prompts import load_prompt
+    from c2t_reward.scorer import ScorerConfig, fit
+
+    if isinstance(budget, str):
+        if budget not in BUDGETS:
+            raise PipelineError(f"--budget must be one of {', '.join(BUDGETS)}, got {budget!r}")
+        budget_name, budget = budget, BUDGETS[budget]
+    else:
+        budget_name = "custom"
+    out = Path(out_dir).resolve()
+    cache = out / "cache"
+    cache.mkdir(parents=True, exist_ok=True)
+    version = c2t_version()
+    t0 = time.perf_counter()
+    timings: dict[str, float] = {}
+
+    # 1. collect ---------------------------------------------------------------------------
+    st_collect = Stage(
+        cache, "collect", _digest("collect", scenario, asdict(budget), seed, version)
+    )
+    if not st_collect.done:
+        t = time.perf_counter()
+        folder = st_collect.start()
+        log(f"[1/5] collecting records on {scenario}: {', '.join(budget.collect_controllers)}")
+        buffers = [
+            collect(scenario, ctl, episodes=1, seed=seed + k, seconds=budget.seconds)
+            for k, ctl in enumerate(budget.collect_controllers)
+        ]
+        buffer = ObservationBuffer.concatenate(buffers)
+        buffer.save(folder / "buffer.npz")
+        st_collect.finish({"records": len(buffer.records), "seconds": time.perf_counter() - t})
+    else:
+        log(f"[1/5] collect: cached ({st_collect.dir.name})")
+    buffer = ObservationBuffer.load(st_collect.dir / "buffer.npz")
+    timings["collect"] = st_collect.info()["seconds"]
+
+    # 2. pairs + labels --------------------------------------------------------------------
+    the_judge = make_judge(judge)
+    the_prompt = load_prompt(prompt)
+    pair_cfg = PairConfig()
+    st_label = Stage(
+        cache,
+        "label",
+        _digest(
+            st_collect.key,
+            budget.n_pairs,
+            asdict(pair_cfg),
+            seed,
+            the_judge.model_id,
+            the_prompt.sha256,
+        ),
+    )
+    if not st_label.done:
+        t = time.perf_counter()
+        folder = st_label.start()
+        log(f"[2/5] labelling {budget.n_pairs} caption pairs with the {judge} judge ({prompt})")
+        pairs = sample_pairs(buffer, budget.n_pairs, pair_cfg, seed=seed)
+        # the label store lives beside the cache so that a rerun never asks a judge twice
+        labels = label_pairs(
+            buffer,
+            pairs,
+            the_judge,
+            the_prompt,
+            LabelStore(out / "labels.sqlite"),
+            progress=progress,
+        )
+        labels.save(folder / "labels.npz")
+        stats = labels.stats
+        st_label.finish(
+            {
+                "pairs": len(pairs.a),
+                "decisive": len(labels.a_idx),
+                "stats": asdict(stats) if stats is not None else {},
+                "seconds": time.perf_counter() - t,
+            }
+        )
+    else:
+        log(f"[2/5] label: cached ({st_label.dir.name})")
+    labels = LabelSet.load(st_label.dir / "labels.npz")
+    timings["label"] = st_label.info()["seconds"]
+    if len(labels.a_idx) < 10:
+        raise PipelineError(
+            f"only {len(labels.a_idx)} decisive labels: too few to fit a scorer (more pairs?)"
+        )
+
+    # 3. scorer ----------------------------------------------------------------------------
+    scorer_cfg = ScorerConfig(epochs=budget.scorer_epochs, seed=seed, progress=False)
+    st_scorer = Stage(cache, "scorer", _digest(st_label.key, scorer_cfg.to_dict()))
+    if not st_scorer.done:
+        t = time.perf_counter()
+        folder = st_scorer.start()
+        log(f"[3/5] fitting the Bradley-Terry scorer on {len(labels.a_idx)} decisive labels")
+        a, b = labels.preferred, labels.rejected
+        result = fit(
+            buffer.records[a],
+            buffer.records[b],
+            [buffer.captions[i] for i in a],
+            [buffer.captions[i] for i in b],
+            labels=_ones(len(a)),
+            weights=labels.weight,
+            config=scorer_cfg,
+        )
+        result.scorer.save(folder / "scorer.pt")
+        st_scorer.finish({"metrics": result.metrics, "seconds": time.perf_counter() - t})
+    else:
+        log(f"[3/5] scorer: cached ({st_scorer.dir.name})")
+    scorer_path = st_scorer.dir / "scorer.pt"
+    timings["scorer"] = st_scorer.info()["seconds"]
+
+    # 4. train MAPPO with ext and with c2t ---------------------------------------------------
+    common = [
+        f"env.scenario={scenario}",
+        f"env.horizon={budget.seconds}",
+        f"experiment.seed={seed}",
+        f"experiment.iterations={budget.iterations}",
+        f"experiment.eval_every={budget.eval_every}",
+        f"experiment.eval_seeds=[{','.join(str(s) for s in budget.eval_seeds)}]",
+        f"experiment.checkpoint_every={max(1, budget.iterations // 4)}",
+        f"algo.sample_size={budget.sample_size}",
+        f"logger.progress={str(progress).lower()}",
+    ]
+    runs: dict[str, dict] = {}
+    for reward in ("ext", "c2t"):
+        overrides = [*common, f"reward={reward}"]
+        if reward == "c2t":
+            overrides.append(f"reward.scorer={scorer_path}")
+        cfg = _compose(overrides)
+        from omegaconf import OmegaConf
+
+        plain = OmegaConf.to_container(cfg, resolve=True)
+        key_cfg = {k: v for k, v in plain.items() if k != "reward"}
+        key_reward = {k: v for k, v in plain["reward"].items() if k != "scorer"}
+        st_train = Stage(
+            cache,
+            f"train_{reward}",
+            _digest(key_cfg, key_reward, st_scorer.key if reward == "c2t" else None, version),
+        )
+        if not st_train.done:
+            from recipes.mappo import train
+
+            log(f"[4/5] training MAPPO with reward={reward} ({budget.iterations} iterations)")
+            t = time.perf_counter()
+            folder = st_train.dir
+            folder.mkdir(parents=True, exist_ok=True)
+            # a killed training resumes from its checkpoint
+            resume = (folder / "checkpoint.pt").exists()
+            result = train(
+                _compose([*overrides, f"experiment.resume={str(resume).lower()}"]), folder
+            )
+            st_train.finish(
+                {
+                    "eval": result.eval,
+                    "history": result.history,
+                    "frames": result.frames,
+                    "seconds": time.perf_counter() - t,
+                }
+            )
+        else:
+            log(f"[4/5] train {reward}: cached ({st_train.dir.name})")
+        runs[reward] = st_train.info()
+        timings[f"train_{reward}"] = runs[reward]["seconds"]
+
+    # 5. baselines ---------------------------------------------------------------------------
+    cfg = _compose([*common, "reward=ext"])
+    st_base = Stage(cache, "baselines", _digest(common, version))
+    if not st_base.done:
+        t = time.perf_counter()
+        st_base.start()
+        log("[5/5] evaluating FixedTime and MaxPressure on the same protocol")
+        base = {
+            name: evaluate_controller(name, cfg, list(budget.eval_seeds))
+            for name in ("fixedtime", "maxpressure")
+        }
+        st_base.finish({"eval": base, "seconds": time.perf_counter() - t})
+    else:
+        log(f"[5/5] baselines: cached ({st_base.dir.name})")
+    baselines = st_base.info()["eval"]
+    timings["baselines"] = st_base.info()["seconds"]
+
+    table = {
+        "FixedTime": baselines["fixedtime"],
+        "MaxPressure": baselines["maxpressure"],
+        "MAPPO ext": runs["ext"]["eval"],
+        "MAPPO c2t": runs["c2t"]["eval"],
+    }
+    results = {
+        "scenario": scenario,
+        "budget": budget_name,
+        "budget_settings": asdict(budget),
+        "seed": seed,
+        "judge": judge,
+        "judge_model_id": the_judge.model_id,
+        "prompt": prompt,
+        "records": st_collect.info()["records"],
+        "labels": {k: v for k, v in st_label.info().items() if k != "seconds"},
+        "scorer": st_scorer.info()["metrics"],
+        "table": {m: {k: row.get(k) for k in EVAL_KEYS} for m, row in table.items()},
+        "stage_seconds": timings,
+        "wall_seconds": time.perf_counter() - t0,
+        "c2t_version": version,
+    }
+    (out / "results.json").write_text(json.dumps(results, indent=2, default=_json_default))
+    plot_curves(runs, baselines, out / "curves.png", scenario)
+    return results
+
+
+def _ones(n: int):
+    import numpy as np
+
+    return np.ones(n, dtype=np.int64)  # label 1: the first observation of each pair is preferred
+
+
+def _json_default(value: Any) -> Any:
+    try:
+        value = float(value)
+    except (TypeError, ValueError):
+        return str(value)
+    return None if math.isnan(value) or math.isinf(value) else value
+
+
+def plot_curves(runs: dict[str, dict], baselines: dict, path: Path, scenario: str) -> Path:
+    """Eval ATT and TTC P10 versus frames for both rewards, baselines as dashed lines."""
+    import matplotlib
+
+    matplotlib.use("Agg", force=False)
+    from matplotlib.figure import Figure
+
+    fig = Figure(figsize=(10, 4), dpi=100)
+    axes = fig.subplots(1, 2)
+    for ax, key, label in (
+        (axes[0], "eval/att", "ATT (s, lower is better)"),
+        (axes[1], "eval/ttc_p10", "TTC P10 (s, higher is better)"),
+    ):
+        for reward, style in (("ext", "o-"), ("c2t", "s-")):
+            rows = [r for r in runs[reward]["history"] if key in r and r[key] is not None]
+            frames = [float(r["frames"]) for r in rows]
+            values = [float(r[key]) for r in rows]
+            ax.plot(frames, values, style, label=f"MAPPO {reward}")
+        base_key = key.split("/")[1]
+        for name, color in (("fixedtime", "0.5"), ("maxpressure", "tab:red")):
+            value = baselines[name].get(base_key)
+            if value is not None and not math.isnan(value):
+                ax.axhline(value, ls="--", color=color, label=name)
+        ax.set_xlabel("frames (env steps)")
+        ax.set_ylabel(label)
+        ax.grid(alpha=0.3)
+        ax.legend(fontsize=8)
+    fig.suptitle(f"C2T pipeline on {scenario}: learning curves")
+    fig.tight_layout()
+    fig.savefig(path)
+    return path
+
+
+def print_table(results: dict, console=None) -> None:
+    """The comparison table of a pipeline run, with rich."""
+    from rich.console import Console
+    from rich.table import Table
+
+    console = console or Console()
+    table = Table(title=f"C2T pipeline on {results['scenario']} (budget {results['budget']})")
+    table.add_column("method")
+    units = {
+        "att": "s",
+        "aql": "veh",
+        "awt": "s",
+        "ttc_p10": "s",
+        "ttc_p25": "s",
+        "harsh_brakes_per_km": "/km",
+        "oscillation": "",
+    }
+    for key in EVAL_KEYS:
+        table.add_column(f"{key} ({units[key]})" if units[key] else key, justify="right")
+    for method, row in results["table"].items():
+        table.add_row(method, *(_fmt(row.get(k)) for k in EVAL_KEYS))
+    console.print(table)
+    lab = results["labels"]
+    sc = results["scorer"]
+    console.print(
+        f"records {results['records']}, pairs {lab.get('pairs')}, decisive labels "
+        f"{lab.get('decisive')}; scorer val accuracy {_fmt(sc.get('val_accuracy'))}, AUC "
+        f"{_fmt(sc.get('val_auc'))}, Spearman {_fmt(sc.get('val_spearman'))}"
+    )
+    stages = ", ".join(f"{k} {v:.0f} s" for k, v in results["stage_seconds"].items())
+    console.print(f"stage wall times: {stages}; total {results['wall_seconds']:.0f} s")
+
+
+def _fmt(value: Any) -> str:
+    if value is None or (isinstance(value, float) and math.isnan(value)):
+        return "-"
+    return f"{value:.3f}" if abs(value) < 10 else f"{value:.1f}"
+
+
+# ----------------------------------------------------------------------------- CLI
+def register(subparsers: argparse._SubParsersAction) -> None:
+    """Add ``pipeline`` to the ``c2t`` command parser."""
+    p = subparsers.add_parser(
+        "pipeline",
+        help="the main job: collect, label, fit the scorer, train MAPPO ext and c2t, compare",
+        description=__doc__,
+        formatter_class=argparse.RawDescriptionHelpFormatter,
+    )
+    p.add_argument("--scenario", default="grid_3x4", help="scenario name (default grid_3x4)")
+    p.add_argument(
+        "--budget", default="demo", choices=sorted(BUDGETS), help="work per stage (default demo)"
+    )
+    p.add_argument("--out", default="outputs/pipeline", help="output folder (default %(default)s)")
+    p.add_argument("--seed", type=int, default=0, help="seed of every stage")
+    p.add_argument("--judge", default="rubric", help="rubric (default), llama_cpp or openai")
+    p.add_argument(
+        "--prompt", default="default", help="prompt: default, efficiency, safety, energy"
+    )
+    p.add_argument("--quiet", action="store_true", help="no progress bars")
+    p.set_defaults(handler=cmd_pipeline)
+
+
+def cmd_pipeline(args: argparse.Namespace) -> int:
+    """``c2t pipeline``."""
+    from rich.console import Console
+
+    from c2t_reward.records import RewardError
+
+    console = Console() if sys.stdout.isatty() else Console(width=130)
+    try:
+        results = run_pipeline(
+            args.out,
+            scenario=args.scenario,
+            budget=args.budget,
+            seed=args.seed,
+            judge=args.judge,
+            prompt=args.prompt,
+            progress=not args.quiet,
+            log=console.print,
+        )
+    except (PipelineError, RewardError) as exc:
+        print(f"error: {exc}", file=sys.stderr)
+        return 2
+    print_table(results, console)
+    out = Path(args.out).resolve()
+    console.print(f"outputs: {out / 'results.json'}, {out / 'curves.png'} (cache: {out / 'cache'})")
+    return 0
+
+
+def main(argv: list[str] | None = None) -> int:
+    """``python -m recipes.pipeline``."""
+    parser = argparse.ArgumentParser(prog="c2t")
+    register(parser.add_subparsers(dest="command", required=True))
+    args = parser.parse_args(["pipeline", *(argv if argv is not None else sys.argv[1:])])
+    return args.handler(args)
+
+
+if __name__ == "__main__":
+    raise SystemExit(main())
