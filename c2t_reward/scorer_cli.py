@@ -1,0 +1,391 @@
+"""The scorer's commands: ``c2t fit-scorer`` and ``c2t eval-scorer``.
+
+:func:`register` adds them to the main ``c2t`` parser; ``python -m c2t_reward.scorer_cli ...``
+runs them on their own through :func:`main`.
+
+* ``c2t fit-scorer --buffer buffer.npz --labels labels.npz --variant fusion --out scorer.pt``:
+  train a Bradley-Terry scorer on a label set over an observation buffer, save it, and print a
+  summary (train/validation sizes, epochs, best validation loss, accuracy, AUC, Spearman).
+* ``c2t eval-scorer --scorer scorer.pt --buffer buffer.npz --labels labels.npz``: the offline
+  metrics of a saved scorer on a label set.
+
+The buffer is read with :meth:`c2t_reward.pairs.ObservationBuffer.load` and the labels with
+:meth:`c2t_reward.labels.LabelSet.load`. A plain ``.npz`` also works: ``records`` and
+``captions`` arrays for a buffer, ``a_idx``, ``b_idx``, ``label`` (and optionally ``weight``)
+for labels, the indices being rows of the buffer.
+
+Errors a user can cause print ``error: <message>`` on stderr and exit with code 2, without a
+traceback. Heavy modules (numpy, torch, rich) are imported inside the command functions.
+"""
+
+from __future__ import annotations
+
+import argparse
+import json
+import math
+import sys
+from collections.abc import Callable
+from pathlib import Path
+from typing import Any
+
+#: Exit code for errors a user caused (argparse uses the same code for bad options).
+EXIT_USAGE = 2
+
+_SCORER_VARIANTS = ("fusion", "numeric_only", "caption_only")
+_CAPTION_VARIANTS = ("full", "caption_only", "shuffled_no_units", "numeric_only")
+
+
+#: ``fit-scorer`` options (argparse dest) that set a ScorerConfig field of the same meaning.
+_CONFIG_OPTIONS: dict[str, str] = {
+    "variant": "variant",
+    "caption_variant": "caption_variant",
+    "epochs": "epochs",
+    "lr": "lr",
+    "tau": "tau",
+    "eta": "eta",
+    "zeta": "zeta",
+    "seed": "seed",
+    "val_fraction": "val_fraction",
+    "batch_size": "batch_size",
+    "patience": "patience",
+    "d_model": "d_model",
+    "n_layers": "n_layers",
+    "threads": "num_threads",
+}
+
+
+class _ConfigDefaultsFormatter(argparse.HelpFormatter):
+    """Help that shows each option's ScorerConfig default.
+
+    The defaults are read when the help is printed, so that building the ``c2t`` parser does
+    not import torch (``c2t --help`` stays fast) and the defaults live in one place.
+    """
+
+    def _get_help_string(self, action: argparse.Action) -> str:
+        text = action.help or ""
+        field = _CONFIG_OPTIONS.get(action.dest)
+        if field is None:
+            return text
+        from c2t_reward.scorer import ScorerConfig
+
+        return f"{text} (default {getattr(ScorerConfig(), field)})"
+
+
+def _guarded(command: Callable[[argparse.Namespace], int]) -> Callable[[argparse.Namespace], int]:
+    """``command`` with the reward layer's user errors turned into ``error: ...``, exit 2."""
+
+    def run(args: argparse.Namespace) -> int:
+        from c2t_reward.records import RewardError
+
+        try:
+            return command(args)
+        except RewardError as exc:
+            print(f"error: {exc}", file=sys.stderr)
+            return EXIT_USAGE
+
+    run.__doc__ = command.__doc__
+    return run
+
+
+# ------------------------------------------------------------------------------------ inputs
+def load_buffer(path: str | Path) -> tuple[Any, list[str]]:
+    """Records and ``full`` captions of an observation buffer.
+
+    Args:
+        path: An :class:`~c2t_reward.pairs.ObservationBuffer` file, or a plain ``.npz`` with
+            ``records`` (structured) and ``captions`` (str) arrays.
+
+    Returns:
+        ``(records, captions)``.
+
+    Raises:
+        ScorerInputError: The file is missing or neither kind of buffer.
+    """
+    import numpy as np
+
+    from c2t_reward.scorer import ScorerInputError
+
+    path = Path(path)
+    if not path.is_file():
+        raise ScorerInputError(f"{path}: no such observation-buffer file")
+    try:
+        with np.load(path, allow_pickle=False) as npz:
+            files = set(npz.files)
+            plain = {"records", "captions"} <= files and "metadata" not in files
+            if plain:
+                records, captions = npz["records"], npz["captions"]
+    except (OSError, ValueError, EOFError) as exc:
+        raise ScorerInputError(f"{path}: not a readable .npz observation buffer: {exc}") from None
+    if not plain:
+        from c2t_reward.pairs import ObservationBuffer
+
+        buffer = ObservationBuffer.load(path)
+        records, captions = buffer.records, buffer.captions
+    if records.dtype.names is None or len(records) != len(captions):
+        raise ScorerInputError(
+            f"{path}: a buffer needs a structured 'records' array and as many 'captions'"
+        )
+    return records, [str(c) for c in captions]
+
+
+def load_labels(path: str | Path, n_records: int) -> tuple[Any, Any, Any, Any]:
+    """The decisive labels of a label set, checked against the buffer's size.
+
+    Args:
+        path: A :class:`~c2t_reward.labels.LabelSet` file, or a plain ``.npz`` with ``a_idx``,
+            ``b_idx``, ``label`` (1 or 2) and optionally ``weight``.
+        n_records: Rows in the buffer the indices refer to.
+
+    Returns:
+        ``(a_idx, b_idx, label, weight)`` as NumPy arrays.
+
+    Raises:
+        ScorerInputError: The file is missing or malformed, or an index is out of range.
+    """
+    import numpy as np
+
+    from c2t_reward.scorer import ScorerInputError
+
+    path = Path(path)
+    if not path.is_file():
+        raise ScorerInputError(f"{path}: no such label-set file")
+    try:
+        with np.load(path, allow_pickle=False) as npz:
+            files = set(npz.files)
+            plain = {"a_idx", "b_idx", "label"} <= files and "metadata" not in files
+            if plain:
+                arrays = {k: npz[k] for k in ("a_idx", "b_idx", "label")}
+                arrays["weight"] = npz["weight"] if "weight" in files else None
+    except (OSError, ValueError, EOFError) as exc:
+        raise ScorerInputError(f"{path}: not a readable .npz label set: {exc}") from None
+    if not plain:
+        from c2t_reward.labels import LabelSet
+
+        labels = LabelSet.load(path)
+        arrays = {k: getattr(labels, k) for k in ("a_idx", "b_idx", "label", "weight")}
+    a_idx = np.asarray(arrays["a_idx"], dtype=np.int64)
+    b_idx = np.asarray(arrays["b_idx"], dtype=np.int64)
+    label = np.asarray(arrays["label"], dtype=np.int64)
+    m = len(a_idx)
+    weight = np.ones(m) if arrays["weight"] is None else np.asarray(arrays["weight"], float)
+    if not (len(b_idx) == len(label) == len(weight) == m):
+        raise ScorerInputError(f"{path}: a_idx, b_idx, label and weight differ in length")
+    for name, idx in (("a_idx", a_idx), ("b_idx", b_idx)):
+        if m and (idx.min() < 0 or idx.max() >= n_records):
+            raise ScorerInputError(
+                f"{path}: {name} has indices outside the buffer's {n_records} rows "
+                "(labels of another buffer?)"
+            )
+    if m and not np.isin(label, (1, 2)).all():
+        raise ScorerInputError(f"{path}: labels must be 1 or 2")
+    return a_idx, b_idx, label, weight
+
+
+def _captions_for(records: Any, captions: list[str], variant: str) -> list[str]:
+    """Buffer captions are ``full``; render the others (``caption_only`` reads the same)."""
+    if variant in ("full", "caption_only"):
+        return captions
+    from c2t_reward.captions import render_captions
+
+    return render_captions(records, variant)
+
+
+def _fmt(value: float, digits: int = 4) -> str:
+    if isinstance(value, float) and math.isnan(value):
+        return "n/a"
+    if float(value).is_integer() and abs(value) < 1e12:
+        return str(int(value))
+    return f"{value:.{digits}f}"
+
+
+def _print_table(title: str, rows: list[tuple[str, str]]) -> None:
+    from rich.console import Console
+    from rich.table import Table
+
+    table = Table(title=title, show_header=False)
+    table.add_column("quantity", style="cyan", no_wrap=True)
+    table.add_column("value", overflow="fold")
+    for key, value in rows:
+        table.add_row(key, value)
+    (Console() if sys.stdout.isatty() else Console(width=120)).print(table)
+
+
+# -------------------------------------------------------------------------------- commands
+def cmd_fit_scorer(args: argparse.Namespace) -> int:
+    """``c2t fit-scorer``: train a scorer on a label set, save it, print a summary."""
+    from c2t_reward.scorer import ScorerConfig, fit
+
+    options = {
+        field: getattr(args, dest)
+        for dest, field in _CONFIG_OPTIONS.items()
+        if getattr(args, dest) is not None
+    }
+    config = ScorerConfig(**options, progress=not args.quiet)
+    records, captions = load_buffer(args.buffer)
+    a_idx, b_idx, label, weight = load_labels(args.labels, len(records))
+    captions_a = captions_b = None
+    if config.uses_captions:
+        used = sorted(set(a_idx.tolist()) | set(b_idx.tolist()))
+        rendered = dict(
+            zip(
+                used,
+                _captions_for(records[used], [captions[i] for i in used], config.caption_variant),
+                strict=True,
+            )
+        )
+        captions_a = [rendered[i] for i in a_idx.tolist()]
+        captions_b = [rendered[i] for i in b_idx.tolist()]
+    result = fit(records[a_idx], records[b_idx], captions_a, captions_b, label, weight, config)
+    out = result.scorer.save(args.out)
+    m = result.metrics
+    if args.history:
+        Path(args.history).write_text(json.dumps(result.history, indent=2))
+    _print_table(
+        f"scorer {config.variant} (captions {config.caption_variant})",
+        [
+            ("pairs train / validation", f"{_fmt(m['n_train'])} / {_fmt(m['n_val'])}"),
+            ("distinct observations", _fmt(m["n_obs"])),
+            ("epochs run (best)", f"{_fmt(m['epochs_run'])} ({_fmt(m['best_epoch'])})"),
+            ("best validation loss", _fmt(m["best_val_loss"])),
+            ("validation accuracy", _fmt(m["val_accuracy"])),
+            ("validation AUC", _fmt(m["val_auc"])),
+            (
+                "validation Spearman (observations)",
+                f"{_fmt(m['val_spearman'])} ({_fmt(m['val_spearman_n'])})",
+            ),
+            ("train accuracy / AUC", f"{_fmt(m['train_accuracy'])} / {_fmt(m['train_auc'])}"),
+            ("parameters / vocabulary", f"{_fmt(m['n_params'])} / {_fmt(m['vocab_size'])}"),
+            ("caption schema hash", str(result.scorer.schema_hash or "-")),
+            ("training time", f"{m['train_seconds']:.1f} s"),
+            ("scorer file", str(out)),
+        ],
+    )
+    return 0
+
+
+def cmd_eval_scorer(args: argparse.Namespace) -> int:
+    """``c2t eval-scorer``: offline metrics of a saved scorer on a label set."""
+    from c2t_reward.scorer import Scorer, evaluate
+
+    scorer = Scorer.load(args.scorer)
+    records, captions = load_buffer(args.buffer)
+    a_idx, b_idx, label, weight = load_labels(args.labels, len(records))
+    captions_a = captions_b = None
+    if scorer.config.uses_captions:
+        rendered = _captions_for(records, captions, scorer.caption_variant)
+        captions_a = [rendered[i] for i in a_idx.tolist()]
+        captions_b = [rendered[i] for i in b_idx.tolist()]
+    metrics = evaluate(
+        scorer,
+        records[a_idx],
+        records[b_idx],
+        captions_a,
+        captions_b,
+        label,
+        weight,
+    )  # observations identified by content, as fit does (buffers repeat identical records)
+    if args.json:
+        Path(args.json).write_text(json.dumps(metrics, indent=2))
+    _print_table(
+        f"scorer {scorer.variant} (captions {scorer.caption_variant}) on {args.labels}",
+        [
+            ("pairs", _fmt(metrics["n_pairs"])),
+            ("accuracy", _fmt(metrics["accuracy"])),
+            ("AUC", _fmt(metrics["auc"])),
+            (
+                "Spearman (observations)",
+                f"{_fmt(metrics['spearman'])} ({_fmt(metrics['spearman_n'])})",
+            ),
+            ("weighted NLL", _fmt(metrics["nll"])),
+        ],
+    )
+    return 0
+
+
+# ------------------------------------------------------------------------------------ parser
+def register(subparsers: argparse._SubParsersAction) -> None:
+    """Add ``fit-scorer`` and ``eval-scorer`` to the ``c2t`` command parser.
+
+    Each command's function is stored as ``handler`` (``args.handler(args)`` returns the exit
+    code and handles the reward layer's user errors itself).
+    """
+    fit_p = subparsers.add_parser(
+        "fit-scorer",
+        help="train a Bradley-Terry reward scorer on a label set",
+        description=(
+            "Train the reward model r_phi (paper eq. bt_loss_full) on the decisive labels of a "
+            "label set over an observation buffer; save it as one file and print the offline "
+            "metrics on the held-out pairs."
+        ),
+        formatter_class=_ConfigDefaultsFormatter,
+    )
+    fit_p.add_argument("--buffer", required=True, help="observation buffer (.npz)")
+    fit_p.add_argument("--labels", required=True, help="label set (.npz) over that buffer")
+    fit_p.add_argument("--variant", choices=_SCORER_VARIANTS, help="model inputs")
+    fit_p.add_argument(
+        "--caption-variant", choices=_CAPTION_VARIANTS, help="caption rendering the model reads"
+    )
+    fit_p.add_argument("--out", default="scorer.pt", help="output file (default scorer.pt)")
+    fit_p.add_argument("--epochs", type=int, help="maximum epochs")
+    fit_p.add_argument("--lr", type=float, help="Adam learning rate")
+    fit_p.add_argument("--tau", type=float, help="Bradley-Terry temperature tau_BT")
+    fit_p.add_argument("--eta", type=float, help="weight of the l2 penalty eta ||phi||^2")
+    fit_p.add_argument("--zeta", type=float, help="weight of the centering term zeta E[r]^2")
+    fit_p.add_argument("--seed", type=int, help="seed of the split, initialisation and batches")
+    fit_p.add_argument(
+        "--val-fraction", type=float, help="share of the pairs held out (early stopping, metrics)"
+    )
+    fit_p.add_argument("--batch-size", type=int, help="pairs per minibatch")
+    fit_p.add_argument("--patience", type=int, help="epochs without improvement before stopping")
+    fit_p.add_argument("--d-model", type=int, help="model width")
+    fit_p.add_argument("--n-layers", type=int, help="transformer blocks of the caption encoder")
+    fit_p.add_argument("--threads", type=int, help="torch threads while fitting")
+    fit_p.add_argument("--history", help="also write the per-epoch history as JSON here")
+    fit_p.add_argument("--quiet", action="store_true", help="no progress bar")
+    fit_p.set_defaults(handler=_guarded(cmd_fit_scorer))
+
+    ev = subparsers.add_parser(
+        "eval-scorer",
+        help="offline metrics of a saved scorer on a label set",
+        description=(
+            "Accuracy, AUC and Spearman (see c2t_reward.scorer) of a saved scorer on the "
+            "decisive labels of a label set over an observation buffer."
+        ),
+    )
+    ev.add_argument("--scorer", required=True, help="scorer file from c2t fit-scorer")
+    ev.add_argument("--buffer", required=True, help="observation buffer (.npz)")
+    ev.add_argument("--labels", required=True, help="label set (.npz) over that buffer")
+    ev.add_argument("--json", help="also write the metrics as JSON here")
+    ev.set_defaults(handler=_guarded(cmd_eval_scorer))
+
+
+def main(argv: list[str] | None = None) -> int:
+    """Run ``fit-scorer`` / ``eval-scorer`` on their own (``python -m c2t_reward.scorer_cli``).
+
+    Args:
+        argv: The arguments (without the program name); ``sys.argv[1:]`` by default.
+
+    Returns:
+        The exit code: 0 on success, 2 for a user error (bad option or file).
+    """
+    parser = argparse.ArgumentParser(
+        prog="python -m c2t_reward.scorer_cli", description="C2T reward scorer commands."
+    )
+    commands = parser.add_subparsers(dest="command", metavar="COMMAND")
+    register(commands)
+    try:
+        args = parser.parse_args(argv)
+    except SystemExit as exc:  # --help or an argparse usage error
+        return exc.code if isinstance(exc.code, int) else EXIT_USAGE
+    if args.command is None:
+        parser.print_help()
+        return EXIT_USAGE
+    try:
+        return args.handler(args)
+    except KeyboardInterrupt:
+        print("interrupted", file=sys.stderr)
+        return 130
+
+
+if __name__ == "__main__":  # pragma: no cover
+    sys.exit(main())
