@@ -149,7 +149,7 @@ class SignalLayout:
 
     def approach_sums(self, lane_values: np.ndarray) -> np.ndarray:
         """Sum of a per-lane quantity over each approach, ``float64[n_signals, 4]``."""
-        return _segment_sums(lane_values[self.approach_lanes], self.approach_lane_offsets).reshape(
+        return segment_sums(lane_values[self.approach_lanes], self.approach_lane_offsets).reshape(
             -1, N_APPROACHES
         )
 
@@ -158,16 +158,16 @@ class SignalLayout:
         counts = lane_counts.astype(np.float64)
         n_in = np.diff(self.roadlink_in_offsets)
         n_out = np.diff(self.roadlink_out_offsets)
-        mean_in = _segment_sums(
+        mean_in = segment_sums(
             counts[self.roadlink_in_lanes], self.roadlink_in_offsets
         ) / np.maximum(n_in, 1)
-        mean_out = _segment_sums(
+        mean_out = segment_sums(
             counts[self.roadlink_out_lanes], self.roadlink_out_offsets
         ) / np.maximum(n_out, 1)
         return mean_in - mean_out
 
 
-def _segment_sums(values: np.ndarray, offsets: np.ndarray) -> np.ndarray:
+def segment_sums(values: np.ndarray, offsets: np.ndarray) -> np.ndarray:
     """Sums of ``values[offsets[k]:offsets[k+1]]`` for every k (empty segments give 0)."""
     csum = np.concatenate([[0.0], np.cumsum(values, dtype=np.float64)])
     return csum[offsets[1:]] - csum[offsets[:-1]]

@@ -24,7 +24,7 @@ from gymnasium import spaces
 
 from c2t_env.engine import Engine
 from c2t_env.errors import ConfigError
-from c2t_env.layout import SignalLayout
+from c2t_env.layout import SignalLayout, segment_sums
 
 #: Metres of lane per vehicle in a standing queue (5 m car + 2.5 m gap): the jam density scale.
 JAM_SPACING = 7.5
@@ -116,10 +116,10 @@ class PressureQueue(Observation):
         stopped = engine.lane_waiting_counts().astype(np.float64)
         n_in = np.maximum(np.diff(layout.roadlink_in_offsets), 1)
         n_out = np.maximum(np.diff(layout.roadlink_out_offsets), 1)
-        incoming = _segment_sum(counts[layout.roadlink_in_lanes], layout.roadlink_in_offsets) / n_in
-        queue = _segment_sum(stopped[layout.roadlink_in_lanes], layout.roadlink_in_offsets) / n_in
+        incoming = segment_sums(counts[layout.roadlink_in_lanes], layout.roadlink_in_offsets) / n_in
+        queue = segment_sums(stopped[layout.roadlink_in_lanes], layout.roadlink_in_offsets) / n_in
         outgoing = (
-            _segment_sum(counts[layout.roadlink_out_lanes], layout.roadlink_out_offsets) / n_out
+            segment_sums(counts[layout.roadlink_out_lanes], layout.roadlink_out_offsets) / n_out
         )
         feats = np.stack(
             [
@@ -165,13 +165,8 @@ class LaneCounts(Observation):
         return np.clip(out, -OBS_BOUND, OBS_BOUND).astype(np.float32)
 
 
-def _segment_sum(values: np.ndarray, offsets: np.ndarray) -> np.ndarray:
-    csum = np.concatenate([[0.0], np.cumsum(values, dtype=np.float64)])
-    return csum[offsets[1:]] - csum[offsets[:-1]]
-
-
 def _segment_mean(values: np.ndarray, offsets: np.ndarray, n: np.ndarray) -> np.ndarray:
-    return np.maximum(_segment_sum(values, offsets) / np.maximum(n, 1), 1.0)
+    return np.maximum(segment_sums(values, offsets) / np.maximum(n, 1), 1.0)
 
 
 OBSERVATIONS: dict[str, type[Observation]] = {

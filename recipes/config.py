@@ -50,7 +50,7 @@ class RewardConfig:
     schedule: str = "warmup"  # lambda(t): constant, warmup, warmup_decay, gated
     lambda_max: float = 1.0  # schedule's largest lambda
     warmup_frac: float = 0.2  # fraction of the frame budget to reach lambda_max
-    normalize: bool = True  # per-stream z-score normalisation
+    normalize: bool = True  # per-stream z-score normalisation (ext: z-score r_ext alone)
     clip: float = 5.0  # soft clip c of normalised streams
 
 
@@ -67,7 +67,8 @@ class AlgoConfig:
     depth: int = 2  # hidden layers of the MLPs
     clip_epsilon: float = 0.2  # PPO clip
     batch_size: int = 128  # minibatch size
-    minibatches: int = 16  # minibatch updates per iteration
+    minibatches: int = 16  # minibatch updates per pass over the buffer
+    epochs: int = 8  # passes of `minibatches` updates per iteration (the paper leaves it open)
     entropy_coef: float = 1e-3  # entropy bonus
     gae_lambda: float = 0.95  # GAE lambda
     gamma: float = 0.99  # discount

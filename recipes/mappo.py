@@ -7,8 +7,11 @@ observations are exactly the env's ``state()``) or only its own (IPPO), ``ClipPP
 Each iteration collects ``algo.sample_size`` env steps (rounded up to whole episodes in the
 ``fixed`` decision mode, so that every iteration starts from a fresh episode and a resumed run
 replays exactly), adds them with their advantages to a replay buffer of the last
-``algo.replay_buffer`` env steps, and makes ``algo.minibatches`` Adam updates on random
-minibatches of ``algo.batch_size`` env steps (paper section 5.3: LLMLight's PPO settings).
+``algo.replay_buffer`` env steps, and makes ``algo.epochs`` x ``algo.minibatches`` Adam updates on
+random minibatches of ``algo.batch_size`` env steps (paper section 5.3: LLMLight's PPO settings;
+the paper does not give the number of passes: 8 learned much faster than 1 on grid_3x4). With
+``reward=ext`` the external reward is z-scored by running statistics and clipped like the c2t
+streams (``reward.normalize=false`` gives the raw reward).
 
 Usage::
 
@@ -71,7 +74,22 @@ def make_parallel_env(env_cfg: EnvConfig | DictConfig, *, seed: int, scenario: s
 def make_reward_wrapper(par_env, reward_cfg: RewardConfig | DictConfig, total_frames: int):
     """Wrap ``par_env`` in the C2T reward (``reward.name=c2t``), or return it unchanged."""
     if reward_cfg.name == "ext":
-        return par_env, None
+        if not reward_cfg.normalize:
+            return par_env, None
+        from c2t_reward.wrapper import C2TReward
+
+        # the external reward alone, z-scored by its running statistics and clipped: the same
+        # scaling the c2t streams get, so that the comparison is about the reward's content
+        wrapper = C2TReward(
+            par_env,
+            None,
+            mask=None,
+            kappa_unsafe=0.0,
+            intrinsic=False,
+            normalize=True,
+            clip=reward_cfg.clip,
+        )
+        return wrapper, wrapper
     if reward_cfg.name != "c2t":
         raise RecipeError(f"reward.name must be 'ext' or 'c2t', got {reward_cfg.name!r}")
     if not reward_cfg.scorer:
@@ -446,7 +464,7 @@ def train(cfg: DictConfig, out_dir: str | Path | None = None) -> TrainResult:
             )
         buffer.extend(batch.reshape(-1))
         sums = {"loss_objective": 0.0, "loss_critic": 0.0, "loss_entropy": 0.0, "kl_approx": 0.0}
-        for _ in range(int(algo.minibatches)):
+        for _ in range(int(algo.minibatches) * int(algo.epochs)):
             sample = buffer.sample()
             loss_vals = loss_module(sample)
             loss = (
@@ -462,7 +480,8 @@ def train(cfg: DictConfig, out_dir: str | Path | None = None) -> TrainResult:
         collector.update_policy_weights_()
         done = batch["next", "done"].reshape(-1)
         ep_reward = batch["next", GROUP, "episode_reward"].mean(-2).reshape(-1)[done]
-        metrics = {f"losses/{k}": v / int(algo.minibatches) for k, v in sums.items()}
+        n_updates = int(algo.minibatches) * int(algo.epochs)
+        metrics = {f"losses/{k}": v / n_updates for k, v in sums.items()}
         metrics["train/episode_reward"] = float(ep_reward.mean()) if ep_reward.numel() else math.nan
         metrics["charts/SPS"] = batch.numel() / max(time.perf_counter() - t_iter, 1e-9)
         metrics["charts/iteration"] = it

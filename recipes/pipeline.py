@@ -51,7 +51,7 @@ class Budget:
 
 BUDGETS: dict[str, Budget] = {
     # make demo: about 5 minutes on 2 cores for grid_3x4
-    "demo": Budget(3600.0, ("random", "fixedtime", "maxpressure"), 2000, 40, 12, 1200, 3, (0,)),
+    "demo": Budget(3600.0, ("random", "fixedtime", "maxpressure"), 2000, 40, 10, 1200, 2, (0,)),
     # the CI test of the whole pipeline
     "tiny": Budget(300.0, ("random", "maxpressure"), 200, 5, 2, 20, 1, (0,)),
     # a longer run (about 30 min per reward on grid_3x4)
