@@ -360,7 +360,14 @@ def main(argv: list[str] | None = None) -> int:
     Returns:
         The exit code: 0 on success, 2 for a user error.
     """
-    parser = build_parser()
+    return run_parser(build_parser(), argv)
+
+
+def run_parser(parser: argparse.ArgumentParser, argv: list[str] | None) -> int:
+    """Parse ``argv`` with a parser of ``handler`` subcommands and run the chosen one.
+
+    Returns the handler's exit code; 2 for a usage error or no command, 130 on Ctrl-C.
+    """
     try:
         args = parser.parse_args(argv)
     except SystemExit as exc:  # --help or an argparse usage error

@@ -373,18 +373,9 @@ def main(argv: list[str] | None = None) -> int:
     )
     commands = parser.add_subparsers(dest="command", metavar="COMMAND")
     register(commands)
-    try:
-        args = parser.parse_args(argv)
-    except SystemExit as exc:  # --help or an argparse usage error
-        return exc.code if isinstance(exc.code, int) else EXIT_USAGE
-    if args.command is None:
-        parser.print_help()
-        return EXIT_USAGE
-    try:
-        return args.handler(args)
-    except KeyboardInterrupt:
-        print("interrupted", file=sys.stderr)
-        return 130
+    from c2t_reward.cli import run_parser
+
+    return run_parser(parser, argv)
 
 
 if __name__ == "__main__":  # pragma: no cover

@@ -1,0 +1,109 @@
+"""The paper's tables (main_jh and the scale table): FixedTime, MaxPressure, MAPPO ext, MAPPO c2t.
+
+For each scenario and seed, runs the whole pipeline (``recipes.pipeline.run_pipeline``: records,
+rubric labels, scorer, MAPPO with ``ext`` and with ``c2t``, baselines on the same protocol) and
+reports the mean and std over seeds of ATT, AQL, AWT, TTC P10/P25 and harsh brakes/km, with the
+wall time of each run. Writes ``benchmarks/results/paper_tables.json`` and appends a dated block
+to ``benchmarks/RESULTS.md``. Not run in CI (hours of CPU at the paper's budget).
+
+Usage:
+    python benchmarks/paper_tables.py --scenarios jinan_1 --seeds 0 1 2 --budget full
+    python benchmarks/paper_tables.py --scenarios jinan_1 jinan_2 hangzhou_1 hangzhou_2
+    python benchmarks/paper_tables.py --scenarios newyork_16x3 grid_28x7   # the scale table
+"""
+
+from __future__ import annotations
+
+import argparse
+import datetime as dt
+import json
+import math
+import platform
+import subprocess
+import time
+from pathlib import Path
+
+import numpy as np
+
+HERE = Path(__file__).resolve().parent
+KEYS = ("att", "aql", "awt", "ttc_p10", "ttc_p25", "harsh_brakes_per_km")
+METHODS = ("FixedTime", "MaxPressure", "MAPPO ext", "MAPPO c2t")
+
+
+def _mean_std(values: list[float]) -> tuple[float, float]:
+    arr = np.asarray([v for v in values if v is not None and not math.isnan(v)], dtype=float)
+    if not len(arr):
+        return math.nan, math.nan
+    return float(arr.mean()), float(arr.std(ddof=1)) if len(arr) > 1 else 0.0
+
+
+def main(argv: list[str] | None = None) -> int:
+    from recipes.pipeline import BUDGETS, run_pipeline
+
+    parser = argparse.ArgumentParser(
+        description=__doc__, formatter_class=argparse.RawDescriptionHelpFormatter
+    )
+    parser.add_argument("--scenarios", nargs="+", default=["jinan_1"])
+    parser.add_argument("--seeds", nargs="+", type=int, default=[0, 1, 2])
+    parser.add_argument("--budget", default="full", choices=sorted(BUDGETS))
+    parser.add_argument("--out", default="outputs/paper_tables", help="pipeline output root")
+    args = parser.parse_args(argv)
+
+    rows = []
+    for scenario in args.scenarios:
+        per_seed = []
+        for seed in args.seeds:
+            t0 = time.perf_counter()
+            res = run_pipeline(
+                Path(args.out) / f"{scenario}_s{seed}",
+                scenario=scenario,
+                budget=args.budget,
+                seed=seed,
+                progress=False,
+                log=lambda msg: print(f"  {msg}"),
+            )
+            wall = time.perf_counter() - t0
+            per_seed.append((res, wall))
+            print(f"{scenario} seed {seed}: {wall:.0f} s (stages {res['stage_seconds']})")
+        for method in METHODS:
+            row = {"scenario": scenario, "method": method, "seeds": list(args.seeds)}
+            for key in KEYS:
+                row[key] = _mean_std([r["table"][method].get(key) for r, _ in per_seed])
+            stage = {"MAPPO ext": "train_ext", "MAPPO c2t": "train_c2t"}.get(method, "baselines")
+            row["wall_s_per_seed"] = [
+                round(r["stage_seconds"].get(stage, 0.0), 1) for r, _ in per_seed
+            ]
+            rows.append(row)
+
+    commit = subprocess.run(
+        ["git", "rev-parse", "--short", "HEAD"], capture_output=True, text=True, cwd=HERE
+    ).stdout.strip()
+    meta = {
+        "date": dt.datetime.now(dt.UTC).isoformat(timespec="seconds"),
+        "commit": commit,
+        "machine": f"{platform.machine()}, {__import__('os').cpu_count()} cpus",
+        "budget": args.budget,
+        "budget_settings": BUDGETS[args.budget].__dict__,
+    }
+    (HERE / "results").mkdir(exist_ok=True)
+    (HERE / "results" / "paper_tables.json").write_text(
+        json.dumps({**meta, "rows": rows}, indent=2, default=str)
+    )
+    head = " | ".join(f"{k} mean ± std" for k in KEYS)
+    lines = [
+        f"\n### paper_tables {meta['date'][:10]} (commit {commit}, {meta['machine']}, budget "
+        f"{args.budget}, seeds {args.seeds})\n",
+        f"| scenario | method | {head} | wall s per seed |",
+        "|---|---|" + "---|" * len(KEYS) + "---|",
+    ]
+    for r in rows:
+        cells = " | ".join(f"{r[k][0]:.2f} ± {r[k][1]:.2f}" for k in KEYS)
+        lines.append(f"| {r['scenario']} | {r['method']} | {cells} | {r['wall_s_per_seed']} |")
+    with open(HERE / "RESULTS.md", "a") as fh:
+        fh.write("\n".join(lines) + "\n")
+    print("\n".join(lines))
+    return 0
+
+
+if __name__ == "__main__":
+    raise SystemExit(main())
