@@ -15,7 +15,6 @@ Example:
 
 from __future__ import annotations
 
-import math
 from dataclasses import dataclass
 
 import numpy as np
@@ -296,8 +295,6 @@ class Engine:
         }
         self._build_routes()
 
-        # per-signal geometry used by read-outs: incoming roads and their lanes
-        self.lane_owner = lane_owner.astype(np.int32)
         self.n_drivables = n_drv
 
     def _build_routes(self) -> None:
@@ -497,13 +494,7 @@ class Engine:
             del self._veh_flow
             self._extend_schedule(horizon)
         self._dyn = self._new_dynamic(len(self._veh_flow))
-        switched = np.zeros(len(self.signal_intersections), dtype=np.int8)
-        kernels.request_phases(
-            self._static,
-            self._dyn,
-            np.zeros(len(self.signal_intersections), dtype=np.int32),
-            switched,
-        )
+        # every signal starts settled in its first green phase
         for s in range(len(self.signal_intersections)):
             kernels.set_signal_lights(self._static, self._dyn, s)
         self.decisions = np.zeros(len(self.signal_intersections), dtype=np.int64)
@@ -712,8 +703,3 @@ def _lane_draws(seed: int, start: int, stop: int) -> np.ndarray:
         a, b = max(lo, start), min(lo + _DRAW_BLOCK, stop)
         out[a - start : b - start] = values[a - lo : b - lo]
     return out
-
-
-def expected_steps(seconds: float, dt: float) -> int:
-    """Number of steps of ``dt`` in ``seconds`` (rounded up)."""
-    return math.ceil(seconds / dt - 1e-9)

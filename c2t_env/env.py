@@ -237,7 +237,7 @@ class TrafficParallelEnv(ParallelEnv, EzPickle):
         self._acting[:] = True
         self.engine.begin_interval()
         self._records = intersection_records(self.engine, self.layout)
-        self._recorder = EpisodeRecorder(self.engine)
+        self._recorder = EpisodeRecorder(self.engine, self.layout)
         self._recorder.sample(self.engine)
         self._obs = self._observe(self.engine)
         zeros = np.zeros(len(self.possible_agents))

@@ -51,7 +51,7 @@ from c2t_env.core.state import (
     I_STEPS,
     I_THROUGHPUT,
     I_VEHICLE_STEPS,
-    PENDING,
+    RUNNING,
     T_DISTANCE,
     T_SPEED_SQ_SUM,
     T_SPEED_SUM,
@@ -112,9 +112,9 @@ class EpisodeRecorder:
     Pass :meth:`sample` as ``on_decision`` to :func:`c2t_env.controllers.run_controller`.
     """
 
-    def __init__(self, engine: Engine) -> None:
+    def __init__(self, engine: Engine, layout: SignalLayout | None = None) -> None:
         self.engine = engine
-        layout = SignalLayout.build(engine.network, engine.signal_intersections)
+        layout = layout or SignalLayout.build(engine.network, engine.signal_intersections)
         self._incoming = np.zeros(engine.network.n_lanes, dtype=bool)
         self._incoming[layout.incoming_lanes] = True
         self.queue_samples: list[float] = []
@@ -162,18 +162,17 @@ def network_metrics(engine: Engine, recorder: EpisodeRecorder | None = None) -> 
     speed_var = t[T_SPEED_SQ_SUM] / vehicle_steps - mean_speed**2 if vehicle_steps else math.nan
     p10, p25, p50 = ttc_percentiles(dy.ttc_hist, (0.10, 0.25, 0.50))
     km = t[T_DISTANCE] / 1000.0
-    entered = state[state != PENDING]
-    entered_mask = dy.veh_state[:emitted] >= 2  # running or finished: they reached a lane
-    del entered
+    entered_mask = state >= RUNNING  # running or finished: they reached a lane
     llm_att = (
         float(dy.veh_incoming_time[:emitted][entered_mask].mean()) if entered_mask.any() else 0.0
     )
+    counts = engine.counts()
     return {
         "time": now,
         "emitted": emitted,
         "finished": int(c[C_FINISHED]),
-        "running": engine.counts()["running"],
-        "waiting": engine.counts()["waiting"],
+        "running": counts["running"],
+        "waiting": counts["waiting"],
         "att": float(engine.average_travel_time()),
         "throughput": int(c[C_FINISHED]),
         "delay": float(delay.mean()) if emitted else 0.0,

@@ -87,8 +87,7 @@ class PressureQueue(Observation):
         super().__init__(engine, layout)
         net = engine.network
         groups = []
-        for s, inter in enumerate(engine.signal_intersections.tolist()):
-            del s
+        for inter in engine.signal_intersections.tolist():
             lo, hi = (
                 net.intersection_roadlink_offsets[inter],
                 net.intersection_roadlink_offsets[inter + 1],

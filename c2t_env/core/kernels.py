@@ -144,6 +144,15 @@ def stop_before_speed(speed, usual_pos, usual_neg, max_neg, distance, dt):
 
 
 @_inline
+def route_link(route_link_table, route_link_offsets, route_offsets, max_lanes, r, pos, lane_idx):
+    """Lane link taken from lane index ``lane_idx`` of road ``pos`` of route ``r``, or -1 when that
+    road is the route's last (or no lane link leads on)."""
+    if pos >= route_offsets[r + 1] - route_offsets[r] - 1:
+        return -1
+    return route_link_table[route_link_offsets[r] + pos * max_lanes + lane_idx]
+
+
+@_inline
 def merge_key_before(rem_a, prio_a, link_a, rem_b, prio_b, link_b):
     """True if a vehicle ``rem_a`` metres before a merge goes before one ``rem_b`` metres before."""
     if rem_a != rem_b:
@@ -313,6 +322,7 @@ def enter_vehicles(st, dy):
     route_link_offsets = st.route_link_offsets
     route_link_table = st.route_link_table
     lane_index = st.lane_index
+    max_lanes = st.max_lanes
     dis = dy.veh_dis
     speed = dy.veh_speed
     acc = dy.veh_acc
@@ -336,11 +346,15 @@ def enter_vehicles(st, dy):
         state[v] = RUNNING
         drivable[v] = lane
         route_pos[v] = 0
-        r = veh_route[v]
-        nl = -1
-        if route_offsets[r + 1] - route_offsets[r] > 1:
-            nl = route_link_table[route_link_offsets[r] + lane_index[lane]]
-        next_link[v] = nl
+        next_link[v] = route_link(
+            route_link_table,
+            route_link_offsets,
+            route_offsets,
+            max_lanes,
+            veh_route[v],
+            0,
+            lane_index[lane],
+        )
         dis[v] = 0.0
         speed[v] = 0.0
         acc[v] = 0.0
@@ -527,12 +541,15 @@ def decide_speeds(st, dy):
                         if cur == d:
                             nl = next_link_of[v]
                         else:
-                            r = veh_route[v]
-                            if rpos >= route_offsets[r + 1] - route_offsets[r] - 1:
-                                break
-                            nl = route_link_table[
-                                route_link_offsets[r] + rpos * max_lanes + lane_index[cur]
-                            ]
+                            nl = route_link(
+                                route_link_table,
+                                route_link_offsets,
+                                route_offsets,
+                                max_lanes,
+                                veh_route[v],
+                                rpos,
+                                lane_index[cur],
+                            )
                         if nl < 0:
                             break
                         nxt = n_lanes + nl
@@ -809,10 +826,15 @@ def move_vehicles(st, dy, now):
         finished = False
         while x > length[d]:
             if d < n_lanes:
-                r = veh_route[v]
-                nl = -1
-                if rpos < route_offsets[r + 1] - route_offsets[r] - 1:
-                    nl = route_link_table[route_link_offsets[r] + rpos * max_lanes + lane_index[d]]
+                nl = route_link(
+                    route_link_table,
+                    route_link_offsets,
+                    route_offsets,
+                    max_lanes,
+                    veh_route[v],
+                    rpos,
+                    lane_index[d],
+                )
                 if nl < 0:
                     finished = True
                     break
@@ -840,11 +862,15 @@ def move_vehicles(st, dy, now):
         dis[v] = x
         route_pos_of[v] = rpos
         if d < n_lanes:
-            r = veh_route[v]
-            nl = -1
-            if rpos < route_offsets[r + 1] - route_offsets[r] - 1:
-                nl = route_link_table[route_link_offsets[r] + rpos * max_lanes + lane_index[d]]
-            next_link_of[v] = nl
+            next_link_of[v] = route_link(
+                route_link_table,
+                route_link_offsets,
+                route_offsets,
+                max_lanes,
+                veh_route[v],
+                rpos,
+                lane_index[d],
+            )
         move_vehicle[n_keep] = v
         # arrivals on the same drivable are queued farthest first
         move_key[n_keep] = d * 1.0e7 - x
