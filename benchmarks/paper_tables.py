@@ -7,7 +7,9 @@ wall time of each run. Writes ``benchmarks/results/paper_tables.json`` and appen
 to ``benchmarks/RESULTS.md``. Not run in CI (hours of CPU at the paper's budget).
 
 Usage:
-    python benchmarks/paper_tables.py --scenarios jinan_1 --seeds 0 1 2 --budget full
+    python benchmarks/paper_tables.py --scenarios jinan_1 --seeds 0 1 2 --budget table
+    python benchmarks/paper_tables.py --seeds 1 --no-write   # one seed (run seeds in parallel),
+    python benchmarks/paper_tables.py --seeds 0 1 2          # then the table from the caches
     python benchmarks/paper_tables.py --scenarios jinan_1 jinan_2 hangzhou_1 hangzhou_2
     python benchmarks/paper_tables.py --scenarios newyork_16x3 grid_28x7   # the scale table
 """
@@ -45,8 +47,11 @@ def main(argv: list[str] | None = None) -> int:
     )
     parser.add_argument("--scenarios", nargs="+", default=["jinan_1"])
     parser.add_argument("--seeds", nargs="+", type=int, default=[0, 1, 2])
-    parser.add_argument("--budget", default="full", choices=sorted(BUDGETS))
+    parser.add_argument("--budget", default="table", choices=sorted(BUDGETS))
     parser.add_argument("--out", default="outputs/paper_tables", help="pipeline output root")
+    parser.add_argument(
+        "--no-write", action="store_true", help="print only (e.g. one seed of a parallel run)"
+    )
     args = parser.parse_args(argv)
 
     rows = []
@@ -75,6 +80,8 @@ def main(argv: list[str] | None = None) -> int:
             ]
             rows.append(row)
 
+    if args.no_write:
+        return 0
     commit = subprocess.run(
         ["git", "rev-parse", "--short", "HEAD"], capture_output=True, text=True, cwd=HERE
     ).stdout.strip()

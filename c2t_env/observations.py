@@ -10,6 +10,12 @@ every value it returns lies inside (values are scaled and clipped to the declare
   pressure, each as vehicles per lane divided by a lane's jam capacity (length / 7.5 m).
 * ``lane_counts``: the phase one-hot and changing flag, then vehicles per incoming lane (padded),
   divided by the lane's jam capacity.
+* ``phase_pressure``: the ``pressure_queue`` features, then per green phase (padded to the most
+  phases of any agent): the phase's pressure (the sum of its movements' per-lane pressures, the
+  quantity MaxPressure maximises) and its queue (stopped vehicles per lane summed over its
+  movements), each divided by :data:`PHASE_SCALE` vehicles. Phase-level inputs put the choice
+  "which phase relieves the most" one linear layer away, which a small shared policy learns
+  far sooner than from the movements alone.
 
 Custom observations: subclass :class:`Observation` and register it with
 :func:`register_observation`, or pass the class itself as ``observation=`` to the env.
@@ -30,6 +36,8 @@ from c2t_env.layout import SignalLayout, segment_sums
 JAM_SPACING = 7.5
 #: Scaled values are clipped to this bound; the ``Box`` spaces use it.
 OBS_BOUND = 10.0
+#: Vehicles per unit of the ``phase_pressure`` phase features.
+PHASE_SCALE = 20.0
 
 
 class Observation:
@@ -136,6 +144,46 @@ class PressureQueue(Observation):
         return np.clip(out, -OBS_BOUND, OBS_BOUND).astype(np.float32)
 
 
+class PhasePressure(PressureQueue):
+    """:class:`PressureQueue`, then per green phase: its pressure and its queue (vehicles / 20)."""
+
+    name = "phase_pressure"
+
+    def __init__(self, engine: Engine, layout: SignalLayout) -> None:
+        super().__init__(engine, layout)
+        net = engine.network
+        offsets = engine.signal_green_offsets
+        rows: list[int] = []
+        links: list[int] = []
+        for s in range(engine.n_signals):
+            for k, p in enumerate(engine.signal_green_phases[offsets[s] : offsets[s + 1]].tolist()):
+                lo, hi = net.phase_roadlink_offsets[p], net.phase_roadlink_offsets[p + 1]
+                rl = net.phase_roadlinks[lo:hi].tolist()
+                rows += [s * self.max_phases + k] * len(rl)
+                links += rl
+        self._rows = np.asarray(rows, dtype=np.int64)
+        self._links = np.asarray(links, dtype=np.int64)
+        self._n_cells = engine.n_signals * self.max_phases
+
+    @property
+    def dim(self) -> int:
+        return super().dim + 2 * self.max_phases
+
+    def __call__(self, engine: Engine) -> np.ndarray:
+        base = super().__call__(engine)
+        layout = self.layout
+        pressure = layout.movement_pressure(engine.lane_vehicle_counts())
+        stopped = engine.lane_waiting_counts().astype(np.float64)
+        n_in = np.maximum(np.diff(layout.roadlink_in_offsets), 1)
+        queue = segment_sums(stopped[layout.roadlink_in_lanes], layout.roadlink_in_offsets) / n_in
+        cells = []
+        for values in (pressure, queue):
+            summed = np.bincount(self._rows, weights=values[self._links], minlength=self._n_cells)
+            cells.append(summed.reshape(engine.n_signals, self.max_phases) / PHASE_SCALE)
+        out = np.concatenate([base, *cells], axis=1)
+        return np.clip(out, -OBS_BOUND, OBS_BOUND).astype(np.float32)
+
+
 class LaneCounts(Observation):
     """Phase one-hot, changing flag, and vehicles per incoming lane (scaled by jam capacity)."""
 
@@ -171,6 +219,7 @@ def _segment_mean(values: np.ndarray, offsets: np.ndarray, n: np.ndarray) -> np.
 OBSERVATIONS: dict[str, type[Observation]] = {
     PressureQueue.name: PressureQueue,
     LaneCounts.name: LaneCounts,
+    PhasePressure.name: PhasePressure,
 }
 
 

@@ -79,6 +79,12 @@ decision step. Eval mode, no autograd, frozen parameters; captions are rendered 
 variant the scorer was trained on when not given (not at all for ``numeric_only``). A record's
 score does not depend on the rest of the batch (up to float rounding).
 
+Given records alone, ``score`` runs the compiled path of :mod:`c2t_reward.fastscore` when the
+scorer has one (the default fusion scorer does): the same tokens as the rendered captions, built
+from the record values in one numba kernel with the frozen network, about 10 times cheaper than
+rendering, tokenizing and calling torch at the wrapper's batch sizes. ``backend="torch"`` runs
+the reference path; the two agree up to float32 rounding (the tests bound it).
+
 Files (:meth:`Scorer.save`, :meth:`Scorer.load`)
 ------------------------------------------------
 One ``torch.save`` file of plain containers and tensors (loaded with ``weights_only=True``):
@@ -767,6 +773,7 @@ class Scorer:
         self.numeric = numeric
         self.schema_hash = schema_hash
         self.metrics = dict(metrics or {})
+        self._compiled: Any = False  # built on first use (see `compiled`)
 
     @property
     def variant(self) -> str:
@@ -811,13 +818,19 @@ class Scorer:
         with torch.inference_mode():
             return self.net.forward_heads(*args) if heads else self.net(*args)
 
-    def score(self, records: np.ndarray, captions: list[str] | None = None) -> np.ndarray:
+    def score(
+        self, records: np.ndarray, captions: list[str] | None = None, *, backend: str = "auto"
+    ) -> np.ndarray:
         """Scores ``r_phi(o)`` of a batch of records (the reward wrapper's per-step call).
 
         Args:
             records: ``structured[n]`` records (the record protocol).
             captions: Their captions in the scorer's caption variant; ``None`` renders them
                 (ignored by ``numeric_only``).
+            backend: ``auto`` (default): the compiled path of :mod:`c2t_reward.fastscore`
+                when no captions are given and the scorer has one, else torch; ``torch``: the
+                reference path (render, tokenize, torch model); ``compiled``: the compiled path
+                (an error when the scorer has none). The two agree up to float32 rounding.
 
         Returns:
             ``float64[n]`` scores.
@@ -825,22 +838,50 @@ class Scorer:
         Raises:
             ScorerInputError: Missing fields, non-finite required values, or a caption count
                 that does not match.
+            ScorerConfigError: ``backend`` is unknown, or ``compiled`` for a scorer without one.
         """
-        return self._score(records, captions, heads=False)
+        return self._score(records, captions, heads=False, backend=backend)
 
-    def score_heads(self, records: np.ndarray, captions: list[str] | None = None) -> np.ndarray:
+    def score_heads(
+        self, records: np.ndarray, captions: list[str] | None = None, *, backend: str = "auto"
+    ) -> np.ndarray:
         """``float64[n, n_heads]`` per-head scores (:meth:`score` combines them linearly)."""
-        return self._score(records, captions, heads=True)
+        return self._score(records, captions, heads=True, backend=backend)
+
+    @property
+    def compiled(self):
+        """The compiled inference path (:class:`c2t_reward.fastscore.CompiledScorer`), or
+        ``None`` when this scorer has none (:func:`c2t_reward.fastscore.unsupported_reason`).
+        Built on first use."""
+        if self._compiled is False:
+            from c2t_reward.fastscore import compile_scorer
+
+            self._compiled = compile_scorer(self)
+        return self._compiled
 
     def _score(
-        self, records: np.ndarray, captions: Sequence[str] | None, heads: bool
+        self,
+        records: np.ndarray,
+        captions: Sequence[str] | None,
+        heads: bool,
+        backend: str = "auto",
     ) -> np.ndarray:
+        if backend not in ("auto", "torch", "compiled"):
+            raise ScorerConfigError(f"backend must be auto, torch or compiled, got {backend!r}")
         records = _require_records(records, self.numeric.fields if self.numeric else ())
         n = len(records)
         if captions is not None and len(captions) != n:
             raise ScorerInputError(f"got {len(captions)} captions for {n} records")
         if not self.config.uses_captions:
             captions = None
+        if backend == "compiled" or (backend == "auto" and captions is None):
+            compiled = self.compiled
+            if compiled is None and backend == "compiled":
+                from c2t_reward.fastscore import unsupported_reason
+
+                raise ScorerConfigError(f"no compiled path: {unsupported_reason(self)}")
+            if compiled is not None:
+                return compiled.score_heads(records) if heads else compiled.score(records)
         chunks = []
         for start in range(0, max(n, 1), _INFERENCE_CHUNK):
             stop = min(start + _INFERENCE_CHUNK, n)

@@ -54,6 +54,8 @@ BUDGETS: dict[str, Budget] = {
     "demo": Budget(3600.0, ("random", "fixedtime", "maxpressure"), 2000, 40, 10, 1200, 2, (0,)),
     # the CI test of the whole pipeline
     "tiny": Budget(300.0, ("random", "maxpressure"), 200, 5, 2, 20, 1, (0,)),
+    # the paper tables' run on 2 cores: 48,000 frames, about 10-15 min per reward on jinan_1
+    "table": Budget(3600.0, ("random", "fixedtime", "maxpressure"), 4000, 60, 40, 1200, 5, (0,)),
     # a longer run (about 30 min per reward on grid_3x4)
     "full": Budget(3600.0, ("random", "fixedtime", "maxpressure"), 6000, 60, 100, 3000, 10, (0,)),
 }

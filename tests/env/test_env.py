@@ -99,7 +99,7 @@ def test_agents_and_spaces(env):
 
 
 @pytest.mark.parametrize("decision", ["phase_switch", "fixed"])
-@pytest.mark.parametrize("observation", ["pressure_queue", "lane_counts"])
+@pytest.mark.parametrize("observation", ["pressure_queue", "lane_counts", "phase_pressure"])
 def test_observations_always_in_space(decision, observation):
     env = c2t_env.parallel_env("grid_3x4", decision=decision, observation=observation, **SHORT)
     for obs, _, infos in _rollout(env, seed=3, n_steps=500):
@@ -112,6 +112,38 @@ def test_observations_always_in_space(decision, observation):
     state = env.state()
     assert state.dtype == np.float32
     assert env.state_space.contains(state)
+
+
+def test_phase_pressure_features_are_maxpressures_phase_pressures():
+    from c2t_env.controllers import MaxPressureController
+    from c2t_env.observations import PHASE_SCALE
+
+    env = c2t_env.parallel_env("grid_3x4", decision="fixed", observation="phase_pressure", **SHORT)
+    env.reset(seed=1)
+    mp = MaxPressureController()
+    mp.reset(env.engine)
+    base = c2t_env.parallel_env("grid_3x4", decision="fixed", **SHORT)
+    base.reset(seed=1)
+    saw_queue = False
+    for _ in range(8):
+        obs, *_ = env.step({a: 1 for a in env.agents})
+        plain, *_ = base.step({a: 1 for a in base.agents})
+        engine = env.engine
+        pressures = mp.phase_pressures(engine)
+        offsets = engine.signal_green_offsets
+        for i, agent in enumerate(env.possible_agents):
+            o = obs[agent]
+            width = o.shape[0] - plain[agent].shape[0]
+            assert width == 2 * int(engine.n_green_phases.max())
+            np.testing.assert_array_equal(o[: plain[agent].shape[0]], plain[agent])
+            n = int(engine.n_green_phases[i])
+            got_p = o[plain[agent].shape[0] :][: width // 2][:n]
+            want = np.clip(pressures[offsets[i] : offsets[i] + n] / PHASE_SCALE, -10, 10)
+            np.testing.assert_allclose(got_p, want, rtol=1e-6, atol=1e-6)
+            got_q = o[plain[agent].shape[0] :][width // 2 :]
+            assert np.all(got_q >= 0) and np.all(got_q[n:] == 0)  # padding phases read 0
+            saw_queue |= bool(got_q.sum() > 0) and engine.lane_waiting_counts().sum() > 0
+    assert saw_queue
 
 
 def test_determinism_two_envs_and_rereset():

@@ -227,7 +227,9 @@ def test_batched_scores_equal_one_by_one(fitted: dict[str, object], data: Pairs)
 def test_score_renders_captions_of_its_variant(fitted: dict[str, object], data: Pairs) -> None:
     scorer = fitted["fusion"].scorer
     records = data.records[:30]
-    assert np.array_equal(scorer.score(records), scorer.score(records, data.captions[:30]))
+    given = scorer.score(records, data.captions[:30])  # captions given: the torch path
+    assert np.array_equal(given, scorer.score(records, backend="torch"))
+    np.testing.assert_allclose(scorer.score(records), given, rtol=1e-5, atol=1e-5)  # compiled
     assert scorer.score(records[:0]).shape == (0,)
     with pytest.raises(ScorerInputError, match="captions for"):
         scorer.score(records, data.captions[:29])
