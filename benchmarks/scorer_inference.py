@@ -23,18 +23,12 @@ Usage: python benchmarks/scorer_inference.py [--scenarios jinan_1 grid_28x7] [--
 from __future__ import annotations
 
 import argparse
-import datetime as dt
-import json
-import os
-import platform
 import statistics
-import subprocess
 import time
-from pathlib import Path
 
 import numpy as np
+from _common import append_block, run_meta, write_results
 
-HERE = Path(__file__).resolve().parent
 VARIANTS = ("numeric_only", "caption_only", "fusion")
 
 
@@ -158,36 +152,20 @@ def main(argv: list[str] | None = None) -> int:
                 )
     if args.no_write or not rows:
         return 0
-    commit = subprocess.run(
-        ["git", "rev-parse", "--short", "HEAD"], capture_output=True, text=True, cwd=HERE
-    ).stdout.strip()
-    meta = {
-        "date": dt.datetime.now(dt.UTC).isoformat(timespec="seconds"),
-        "commit": commit,
-        "machine": f"{platform.machine()} {platform.processor() or ''}".strip(),
-        "cpus": os.cpu_count(),
-        "python": platform.python_version(),
-        "load_1min": os.getloadavg()[0],
-    }
-    (HERE / "results").mkdir(exist_ok=True)
-    (HERE / "results" / "scorer_inference.json").write_text(
-        json.dumps({**meta, "rows": rows}, indent=2)
-    )
-    lines = [
-        f"\n### scorer_inference {meta['date'][:10]} (commit {commit}, {meta['machine']}, "
-        f"{meta['cpus']} cpus, load {meta['load_1min']:.1f})\n",
+    meta = run_meta()
+    write_results("scorer_inference", meta, rows)
+    table = [
         "| scenario | agents | variant | backend | decision step (ms) | call (us) | "
         "per record (us) | share of step |",
         "|---|---|---|---|---|---|---|---|",
     ]
     for r in rows:
-        lines.append(
+        table.append(
             f"| {r['scenario']} | {r['agents']} | {r['variant']} | {r['backend']} | "
             f"{r['decision_step_ms']:.2f} | {r['call_us']:.1f} | {r['per_record_us']:.1f} | "
             f"{r['share_of_step']:.1%} |"
         )
-    with open(HERE / "RESULTS.md", "a") as fh:
-        fh.write("\n".join(lines) + "\n")
+    append_block("scorer_inference", meta, [table])
     return 0
 
 

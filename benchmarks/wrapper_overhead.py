@@ -2,11 +2,13 @@
 
 Bare env vs ``C2TReward`` (best of 3, interleaved), the wrapper's own time inside ``step()``, the
 per-stream means/stds and the mask activation rate. ``linear``: a fixed linear scorer;
-``tiny``: a small real scorer (numeric_only) fitted on synthetic labels.
+``tiny``: a small real scorer (numeric_only) fitted on synthetic labels; ``fusion``: the default
+fusion scorer (captions + numerics) fitted on synthetic labels, scored on its compiled path (what
+``Scorer.score`` runs); ``fusion_torch``: the same scorer on the torch reference path.
 Needs C2T_DATA_DIR with jinan_1. Writes benchmarks/results/wrapper_overhead_<scorer>.json and a
 row in benchmarks/RESULTS.md.
 
-usage: python benchmarks/wrapper_overhead.py [linear|tiny]
+usage: python benchmarks/wrapper_overhead.py [linear|tiny|fusion|fusion_torch]
 """
 
 import datetime as dt
@@ -112,6 +114,49 @@ if scorer_kind == "tiny":
         np.where(a["delay"] < b["delay"], 1, 2),
         config=ScorerConfig(variant="numeric_only", d_model=8, epochs=8),
     ).scorer
+
+elif scorer_kind in ("fusion", "fusion_torch"):
+    import torch
+
+    torch.set_num_threads(1)
+    from c2t_reward.captions import render_captions
+    from c2t_reward.records import empty_records
+    from c2t_reward.scorer import ScorerConfig, fit
+
+    rng = np.random.default_rng(0)
+    r = empty_records(600)
+    r["phase"] = rng.integers(0, 4, 600)
+    r["elapsed"] = rng.integers(0, 60, 600)
+    r["queue"] = rng.integers(0, 15, (600, 4))
+    r["pressure"] = r["queue"] - rng.integers(0, 3, (600, 4))
+    r["delay"] = rng.uniform(0, 40, 600)
+    r["throughput"] = rng.integers(0, 20, 600)
+    r["ttc_p10"] = np.where(rng.random(600) < 0.8, rng.uniform(0.5, 30, 600), np.nan)
+    r["ttc_p50"] = r["ttc_p10"] + 5
+    r["harsh_brakes"] = rng.integers(0, 5, 600)
+    r["near_speed"] = rng.uniform(0, 15, 600)
+    r["near_acc"] = rng.uniform(-3, 2, 600)
+    r["near_distance"] = rng.uniform(0, 100, 600)
+    caps = render_captions(r)
+    ia, ib = rng.integers(0, 600, 2000), rng.integers(0, 600, 2000)
+    u = -r["queue"].sum(axis=1) - 0.5 * r["delay"]
+    fused = fit(
+        r[ia],
+        r[ib],
+        [caps[i] for i in ia],
+        [caps[i] for i in ib],
+        np.where(u[ia] > u[ib], 1, 2),
+        config=ScorerConfig(variant="fusion", epochs=3),
+    ).scorer
+    backend = "compiled" if scorer_kind == "fusion" else "torch"
+
+    class OnBackend:
+        """The fitted scorer, called on one inference path."""
+
+        def score(self, rec):
+            return fused.score(rec, backend=backend)
+
+    scorer = OnBackend()
 
 bare_env, wrap_env = make(False), make(True, scorer)
 episode(bare_env)

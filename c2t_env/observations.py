@@ -117,7 +117,8 @@ class PressureQueue(Observation):
     def dim(self) -> int:
         return self.max_phases + 1 + 4 * self.max_movements
 
-    def __call__(self, engine: Engine) -> np.ndarray:
+    def movement_counts(self, engine: Engine) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
+        """Per road link, vehicles per lane: incoming, stopped (queue) and outgoing."""
         layout = self.layout
         counts = engine.lane_vehicle_counts().astype(np.float64)
         stopped = engine.lane_waiting_counts().astype(np.float64)
@@ -128,6 +129,10 @@ class PressureQueue(Observation):
         outgoing = (
             segment_sums(counts[layout.roadlink_out_lanes], layout.roadlink_out_offsets) / n_out
         )
+        return incoming, queue, outgoing
+
+    def _parts(self, engine: Engine, counts: tuple[np.ndarray, ...]) -> list[np.ndarray]:
+        incoming, queue, outgoing = counts
         feats = np.stack(
             [
                 incoming / self._in_scale,
@@ -138,9 +143,10 @@ class PressureQueue(Observation):
             axis=1,
         )
         per_agent = feats[self._movement] * self._mask[..., None]
-        out = np.concatenate(
-            [self._phase_part(engine), per_agent.reshape(engine.n_signals, -1)], axis=1
-        )
+        return [self._phase_part(engine), per_agent.reshape(engine.n_signals, -1)]
+
+    def __call__(self, engine: Engine) -> np.ndarray:
+        out = np.concatenate(self._parts(engine, self.movement_counts(engine)), axis=1)
         return np.clip(out, -OBS_BOUND, OBS_BOUND).astype(np.float32)
 
 
@@ -169,19 +175,14 @@ class PhasePressure(PressureQueue):
     def dim(self) -> int:
         return super().dim + 2 * self.max_phases
 
-    def __call__(self, engine: Engine) -> np.ndarray:
-        base = super().__call__(engine)
-        layout = self.layout
-        pressure = layout.movement_pressure(engine.lane_vehicle_counts())
-        stopped = engine.lane_waiting_counts().astype(np.float64)
-        n_in = np.maximum(np.diff(layout.roadlink_in_offsets), 1)
-        queue = segment_sums(stopped[layout.roadlink_in_lanes], layout.roadlink_in_offsets) / n_in
-        cells = []
-        for values in (pressure, queue):
+    def _parts(self, engine: Engine, counts: tuple[np.ndarray, ...]) -> list[np.ndarray]:
+        incoming, queue, outgoing = counts
+        parts = super()._parts(engine, counts)
+        # per-lane pressure of every movement (SignalLayout.movement_pressure), then per phase
+        for values in (incoming - outgoing, queue):
             summed = np.bincount(self._rows, weights=values[self._links], minlength=self._n_cells)
-            cells.append(summed.reshape(engine.n_signals, self.max_phases) / PHASE_SCALE)
-        out = np.concatenate([base, *cells], axis=1)
-        return np.clip(out, -OBS_BOUND, OBS_BOUND).astype(np.float32)
+            parts.append(summed.reshape(engine.n_signals, self.max_phases) / PHASE_SCALE)
+        return parts
 
 
 class LaneCounts(Observation):

@@ -209,41 +209,32 @@ def _tokens(
     length = 0
     for s in range(n_slots):
         v = rounded[s]
-        for q in range(prefix.shape[1]):
-            t = prefix[s, q]
-            if t < 0:
-                break
-            ids[length] = t
-            vals[length, 0] = 0.0
-            vals[length, 1] = 0.0
-            vals[length, 2] = 0.0
-            length += 1
+        length = _words(prefix[s], ids, vals, length)
         if optional[s] and not math.isfinite(v):
-            ids[length] = words[0]
-            vals[length, 0] = 0.0
-            vals[length, 1] = 0.0
-            vals[length, 2] = 0.0
-            length += 1
+            length = _words(words[:1], ids, vals, length)
             continue
-        k = kind[s]
-        if k == _K_FLAG_WORD:
-            ids[length] = words[1] if v != 0.0 else words[2]
-            vals[length, 0] = 0.0
-            vals[length, 1] = 0.0
-            vals[length, 2] = 0.0
+        if kind[s] == _K_FLAG_WORD:
+            length = _words(words[1:2] if v != 0.0 else words[2:3], ids, vals, length)
         else:
             _number(v, zero_id, pos_ids, neg_ids, ids, vals, length)
-        length += 1
-        for q in range(suffix.shape[1]):
-            t = suffix[s, q]
-            if t < 0:
-                break
-            ids[length] = t
-            vals[length, 0] = 0.0
-            vals[length, 1] = 0.0
-            vals[length, 2] = 0.0
             length += 1
+        length = _words(suffix[s], ids, vals, length)
     return min(length, max_tokens)
+
+
+@njit(cache=True, nogil=True, inline="always")
+def _words(tokens, ids, vals, at):
+    """Append the word tokens ``tokens`` (up to a -1) at ``at``; the new length."""
+    for q in range(tokens.shape[0]):
+        t = tokens[q]
+        if t < 0:
+            break
+        ids[at] = t
+        vals[at, 0] = 0.0
+        vals[at, 1] = 0.0
+        vals[at, 2] = 0.0
+        at += 1
+    return at
 
 
 @njit(cache=True, nogil=True)
@@ -893,10 +884,39 @@ def compile_scorer(scorer: Scorer) -> CompiledScorer | None:
     return CompiledScorer(scorer)
 
 
+def inference_cost(
+    scorer: Scorer, records: np.ndarray, batch: int = 12, calls: int = 200
+) -> dict[str, float]:
+    """Median microseconds per record of ``scorer.score`` on batches of ``batch`` records.
+
+    Returns:
+        ``{"torch": us, "compiled": us}`` (``compiled`` only when the scorer has that path).
+    """
+    import statistics
+    import time
+
+    if len(records) == 0:
+        return {}
+    batches = [records[i : i + batch] for i in range(0, min(len(records), batch * 20), batch)]
+    per_batch = max(calls // len(batches), 1)
+    out = {}
+    for backend in ("torch", "compiled") if scorer.compiled is not None else ("torch",):
+        times = []
+        for chunk in batches:
+            scorer.score(chunk, backend=backend)  # warm-up (compilation, caches)
+            t = time.perf_counter()
+            for _ in range(per_batch):
+                scorer.score(chunk, backend=backend)
+            times.append((time.perf_counter() - t) / per_batch / len(chunk))
+        out[backend] = statistics.median(times) * 1e6
+    return out
+
+
 __all__ = [
     "TEMPLATE_VARIANTS",
     "CaptionTemplate",
     "CompiledScorer",
     "compile_scorer",
+    "inference_cost",
     "unsupported_reason",
 ]

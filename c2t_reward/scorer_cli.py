@@ -284,6 +284,10 @@ def cmd_eval_scorer(args: argparse.Namespace) -> int:
         label,
         weight,
     )  # observations identified by content, as fit does (buffers repeat identical records)
+    from c2t_reward.fastscore import inference_cost
+
+    cost = inference_cost(scorer, records)
+    metrics.update({f"inference_us_per_record_{k}": v for k, v in cost.items()})
     if args.json:
         Path(args.json).write_text(json.dumps(metrics, indent=2))
     _print_table(
@@ -297,6 +301,7 @@ def cmd_eval_scorer(args: argparse.Namespace) -> int:
                 f"{_fmt(metrics['spearman'])} ({_fmt(metrics['spearman_n'])})",
             ),
             ("weighted NLL", _fmt(metrics["nll"])),
+            *[(f"inference, {k} path (batch 12)", f"{v:.1f} us/record") for k, v in cost.items()],
         ],
     )
     return 0

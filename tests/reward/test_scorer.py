@@ -494,7 +494,9 @@ def test_cli_fit_and_eval(tmp_path, capsys: pytest.CaptureFixture) -> None:
     assert "validation AUC" in text and " / 10" in text
     assert Scorer.load(out).config.tau == 0.8
     assert main(["eval-scorer", "--scorer", str(out), *common]) == 0
-    assert "Spearman" in capsys.readouterr().out
+    text = capsys.readouterr().out
+    assert "Spearman" in text
+    assert "inference, compiled path (batch 12)" in text and "us/record" in text
     assert main(["eval-scorer", "--scorer", str(tmp_path / "nope.pt"), *common]) == 2
     assert "nope.pt: no such scorer file" in capsys.readouterr().err
     bad = tmp_path / "bad_labels.npz"

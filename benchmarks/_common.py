@@ -1,0 +1,48 @@
+"""What every benchmark script writes: run metadata, a results JSON and a RESULTS.md block."""
+
+from __future__ import annotations
+
+import datetime as dt
+import json
+import os
+import platform
+import subprocess
+from pathlib import Path
+from typing import Any
+
+HERE = Path(__file__).resolve().parent
+
+
+def run_meta(**extra: Any) -> dict[str, Any]:
+    """Date (UTC), commit, machine, CPU count, Python version and 1-minute load, plus ``extra``."""
+    commit = subprocess.run(
+        ["git", "rev-parse", "--short", "HEAD"], capture_output=True, text=True, cwd=HERE
+    ).stdout.strip()
+    return {
+        "date": dt.datetime.now(dt.UTC).isoformat(timespec="seconds"),
+        "commit": commit,
+        "machine": f"{platform.machine()} {platform.processor() or ''}".strip(),
+        "cpus": os.cpu_count(),
+        "python": platform.python_version(),
+        "load_1min": round(os.getloadavg()[0], 2),
+        **extra,
+    }
+
+
+def write_results(name: str, meta: dict[str, Any], rows: list[dict[str, Any]]) -> Path:
+    """``benchmarks/results/<name>.json`` with ``meta`` and ``rows``."""
+    path = HERE / "results" / f"{name}.json"
+    path.parent.mkdir(exist_ok=True)
+    path.write_text(json.dumps({**meta, "rows": rows}, indent=2, default=float))
+    return path
+
+
+def append_block(name: str, meta: dict[str, Any], tables: list[list[str]], note: str = "") -> None:
+    """Append a dated ``### name`` block with the given markdown tables to RESULTS.md."""
+    title = (
+        f"\n### {name} {meta['date'][:10]} (commit {meta['commit']}, {meta['machine']}, "
+        f"{meta['cpus']} cpus, load {meta['load_1min']:.1f}{', ' + note if note else ''})\n"
+    )
+    body = "\n\n".join("\n".join(t) for t in tables)
+    with open(HERE / "RESULTS.md", "a") as fh:
+        fh.write(title + "\n" + body + "\n")
