@@ -320,19 +320,63 @@ MAX_WINDOW = 5
 OK, UNSURE_ROUNDING, NOT_FINITE = 0, 1, 2
 
 
-# fastmath without "nnan"/"ninf": the kernel tests for NaN (missing values) itself.
-_FAST = {"nsz", "arcp", "contract", "afn", "reassoc"}
-
-
-@njit(cache=True, nogil=True, fastmath=_FAST, error_model="numpy")
-def _score_kernel(
+@njit(cache=True, nogil=True)
+def _prepare(
     buf,
     offsets,
     codes,
     given,
     values,
     rounded,
+    kind,
     optional,
+    use_captions,
+    use_numerics,
+    numerics_given,
+    num_slot,
+    num_missing,
+    num_fill,
+):
+    """Read and round the slot values for :func:`_score_kernel`; returns a status.
+
+    Unless ``given``, the slot values are read from the record bytes ``buf`` (:func:`_gather`)
+    into ``values`` and rounded into ``rounded``. ``UNSURE_ROUNDING``: a value needs Python's
+    decimal rounding (the caller rounds it and calls again with ``given``); ``NOT_FINITE``: a
+    required caption value or numeric input is not finite (the caller's torch path raises the
+    precise error).
+
+    A function of its own, without fastmath: numba compiles the functions a kernel calls with
+    the kernel's flags, and the exact rounding (:func:`_times_ten`) must not be reassociated.
+    """
+    n, n_slots = values.shape
+    if not given:
+        _gather(buf, offsets, codes, values)
+        if use_captions:
+            exact = np.empty((n, n_slots), dtype=np.bool_)
+            if _round_slots(values, kind, rounded, exact):
+                return UNSURE_ROUNDING
+    if use_captions:
+        for i in range(n):
+            for j in range(n_slots):
+                if not optional[j] and not math.isfinite(values[i, j]):
+                    return NOT_FINITE
+    if use_numerics and not numerics_given:
+        for i in range(n):
+            for k in range(num_slot.shape[0]):
+                required = not num_missing[k] and math.isnan(num_fill[k])
+                if required and not math.isfinite(values[i, num_slot[k]]):
+                    return NOT_FINITE
+    return OK
+
+
+# fastmath without "nnan"/"ninf": the kernel tests for NaN (missing values) itself.
+_FAST = {"nsz", "arcp", "contract", "afn", "reassoc"}
+
+
+@njit(cache=True, nogil=True, fastmath=_FAST, error_model="numpy")
+def _score_kernel(
+    values,
+    rounded,
     numerics,
     numerics_given,
     num_slot,
@@ -369,13 +413,8 @@ def _score_kernel(
     out_heads,
     out,
 ):
-    """``out[i] = r_phi(record i)`` and ``out_heads[i] =`` its head scores; returns a status.
-
-    Unless ``given``, the slot values are read from the record bytes ``buf`` (:func:`_gather`)
-    into ``values`` and rounded into ``rounded`` first; the kernel stops with
-    ``UNSURE_ROUNDING`` when a value needs Python's decimal rounding (the caller rounds it and
-    calls again with ``given``) and with ``NOT_FINITE`` when a required caption value or
-    numeric input is not finite (the caller's torch path raises the precise error).
+    """``out[i] = r_phi(record i)`` and ``out_heads[i] =`` its head scores, from the slot
+    values and their rounded forms (:func:`_prepare`).
 
     ``static[layout, t]`` is token ``t``'s pre-activation without its value tokens' terms (its
     position code, the value bias and the word tokens in its window), for the caption layout of
@@ -385,23 +424,6 @@ def _score_kernel(
     vectors are :data:`LANES` wide (zero beyond ``dc``).
     """
     n, n_slots = values.shape
-    if not given:
-        _gather(buf, offsets, codes, values)
-        if use_captions:
-            exact = np.empty((n, n_slots), dtype=np.bool_)
-            if _round_slots(values, kind, rounded, exact):
-                return UNSURE_ROUNDING
-    if use_captions:
-        for i in range(n):
-            for j in range(n_slots):
-                if not optional[j] and not math.isfinite(values[i, j]):
-                    return NOT_FINITE
-    if use_numerics and not numerics_given:
-        for i in range(n):
-            for k in range(num_slot.shape[0]):
-                required = not num_missing[k] and math.isnan(num_fill[k])
-                if required and not math.isfinite(values[i, num_slot[k]]):
-                    return NOT_FINITE
     d = head1_w.shape[0]
     dn = num_b.shape[0] if use_numerics else 0
     width_in = (dc if use_captions else 0) + dn
@@ -518,7 +540,6 @@ def _score_kernel(
             out_heads[i, h] = x
             total += x * head_weights[h]
         out[i] = total
-    return OK
 
 
 # ------------------------------------------------------------------------------ scorer
@@ -815,57 +836,67 @@ class CompiledScorer:
         out_heads = np.empty((n, self.n_heads), dtype=np.float32)
         out = np.empty(n, dtype=np.float32)
         for _ in range(2):
-            status = _score_kernel(
+            status = _prepare(
                 buf,
                 offsets,
                 codes,
                 given,
                 values,
                 rounded,
+                self.kind,
                 self.optional,
-                numerics,
+                self.use_captions,
+                self.use_numerics,
                 numerics_given,
                 self.num_slot,
                 self.num_missing,
                 self.num_fill,
-                self.num_cap,
-                self.num_mean,
-                self.num_std,
-                self.kind,
-                self.opt_slots,
-                self.words,
-                self.zero_id,
-                self.pos_ids,
-                self.neg_ids,
-                self.static,
-                self.neighbour,
-                self.token_slot,
-                self.lengths,
-                self.use_captions,
-                self.use_numerics,
-                self.dc,
-                self.context,
-                self.vocab,
-                self.value_w,
-                self.norm_w,
-                self.norm_b,
-                self.num_w,
-                self.num_b,
-                self.head1_w,
-                self.head1_b,
-                self.head2_w,
-                self.head2_b,
-                self.head_weights,
-                out_heads,
-                out,
             )
-            if status == UNSURE_ROUNDING:  # values were read: round them in Python, go again
-                rounded = self.rounded_values(values)
-                given = True
-                continue
-            break
+            if status != UNSURE_ROUNDING:
+                break
+            rounded = self.rounded_values(values)  # values were read: round them in Python
+            given = True
         if status == NOT_FINITE:
             return self.scorer._score(records, None, heads, backend="torch")
+        _score_kernel(
+            values,
+            rounded,
+            numerics,
+            numerics_given,
+            self.num_slot,
+            self.num_missing,
+            self.num_fill,
+            self.num_cap,
+            self.num_mean,
+            self.num_std,
+            self.kind,
+            self.opt_slots,
+            self.words,
+            self.zero_id,
+            self.pos_ids,
+            self.neg_ids,
+            self.static,
+            self.neighbour,
+            self.token_slot,
+            self.lengths,
+            self.use_captions,
+            self.use_numerics,
+            self.dc,
+            self.context,
+            self.vocab,
+            self.value_w,
+            self.norm_w,
+            self.norm_b,
+            self.num_w,
+            self.num_b,
+            self.head1_w,
+            self.head1_b,
+            self.head2_w,
+            self.head2_b,
+            self.head_weights,
+            out_heads,
+            out,
+        )
         return (out_heads if heads else out).astype(np.float64)
 
     def score(self, records: np.ndarray) -> np.ndarray:

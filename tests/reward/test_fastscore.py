@@ -21,6 +21,7 @@ from c2t_reward.fastscore import (
     _K_ROUND1,
     CompiledScorer,
     _round_slots,
+    _times_ten,
     compile_scorer,
     unsupported_reason,
 )
@@ -134,7 +135,13 @@ def test_tokens_equal_for_any_values(
     assert np.array_equal(fast.values, text.values)
 
 
-def test_rounding_to_a_tenth_equals_python_formatting() -> None:
+def test_rounding_to_a_tenth_equals_python_formatting(scorers: dict) -> None:
+    # Score first: numba compiles the functions a kernel calls with the kernel's flags, and a
+    # fastmath kernel calling the rounding once made the product error read 0 (ties broken
+    # wrongly), for every later caller too (through the cache).
+    scorers["fusion"].score(make_records(5, np.random.default_rng(0)))
+    # 10 * 14.850000000000001 = 148.50000000000001421...: fl() gives 148.5, the error 2**-46
+    assert _times_ten(14.850000000000001) == (148.5, 2.0**-46)
     rng = np.random.default_rng(0)
     values = np.concatenate(
         [
@@ -143,6 +150,7 @@ def test_rounding_to_a_tenth_equals_python_formatting() -> None:
             rng.normal(0, 100, 20000),
             np.arange(-3000, 3000) * 0.05,
             [0.05, 0.15, 0.25, 0.35, 0.45, -0.05, -0.25, 1e14 + 0.25, -0.0, 5e-324],
+            [14.850000000000001, -14.850000000000001, 2.4499999999999997, 0.35000000000000003],
         ]
     ).reshape(-1, 1)
     out, exact = np.empty_like(values), np.empty(values.shape, dtype=bool)
