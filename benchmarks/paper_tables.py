@@ -39,6 +39,49 @@ def _mean_std(values: list[float]) -> tuple[float, float]:
     return float(arr.mean()), float(arr.std(ddof=1)) if len(arr) > 1 else 0.0
 
 
+def plot_seed_curves(scenario: str, runs: list[dict], table: dict) -> Path:
+    """Mean and min-max band over seeds of eval ATT and TTC P10 versus frames, both rewards,
+    with FixedTime and MaxPressure dashed: ``benchmarks/results/curves_<scenario>.png``."""
+    import matplotlib
+
+    matplotlib.use("Agg", force=False)
+    from matplotlib.figure import Figure
+
+    fig = Figure(figsize=(10, 4), dpi=100)
+    axes = fig.subplots(1, 2)
+    for ax, key, label in (
+        (axes[0], "att", "ATT (s, lower is better)"),
+        (axes[1], "ttc_p10", "TTC P10 (s, higher is better)"),
+    ):
+        for reward, style in (("ext", "o-"), ("c2t", "s-")):
+            series = [
+                {float(r["frames"]): float(r[f"eval/{key}"]) for r in run.get(reward, [])}
+                for run in runs
+            ]
+            frames = sorted(set.intersection(*(set(s) for s in series))) if series else []
+            if not frames:
+                continue
+            values = np.array([[s[f] for f in frames] for s in series])
+            line = ax.plot(frames, values.mean(axis=0), style, label=f"MAPPO {reward}")[0]
+            ax.fill_between(
+                frames, values.min(axis=0), values.max(axis=0), color=line.get_color(), alpha=0.2
+            )
+        for name, color in (("FixedTime", "0.5"), ("MaxPressure", "tab:red")):
+            value = table.get(name, {}).get(key)
+            if value is not None and not math.isnan(value):
+                ax.axhline(value, ls="--", color=color, label=name)
+        ax.set_xlabel("frames (env steps)")
+        ax.set_ylabel(label)
+        ax.grid(alpha=0.3)
+        ax.legend(fontsize=8)
+    fig.suptitle(f"{scenario}: MAPPO learning curves, mean and range over {len(runs)} seeds")
+    fig.tight_layout()
+    path = HERE / "results" / f"curves_{scenario}.png"
+    path.parent.mkdir(exist_ok=True)
+    fig.savefig(path)
+    return path
+
+
 def main(argv: list[str] | None = None) -> int:
     from recipes.pipeline import BUDGETS, run_pipeline
 
@@ -55,6 +98,8 @@ def main(argv: list[str] | None = None) -> int:
     args = parser.parse_args(argv)
 
     rows = []
+    curves: list[tuple[str, dict]] = []
+    baselines: dict[str, dict] = {}
     for scenario in args.scenarios:
         per_seed = []
         for seed in args.seeds:
@@ -69,6 +114,8 @@ def main(argv: list[str] | None = None) -> int:
             )
             wall = time.perf_counter() - t0
             per_seed.append((res, wall))
+            curves.append((scenario, res["curves"]))
+            baselines[scenario] = res["table"]
             print(f"{scenario} seed {seed}: {wall:.0f} s (stages {res['stage_seconds']})")
         for method in METHODS:
             row = {"scenario": scenario, "method": method, "seeds": list(args.seeds)}
@@ -92,6 +139,10 @@ def main(argv: list[str] | None = None) -> int:
         "budget": args.budget,
         "budget_settings": BUDGETS[args.budget].__dict__,
     }
+    for scenario in args.scenarios:
+        seeds = [r for r in curves if r[0] == scenario]
+        path = plot_seed_curves(scenario, [c for _, c in seeds], baselines[scenario])
+        print(f"curves: {path}")
     (HERE / "results").mkdir(exist_ok=True)
     (HERE / "results" / "paper_tables.json").write_text(
         json.dumps({**meta, "rows": rows}, indent=2, default=str)

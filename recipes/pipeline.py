@@ -325,6 +325,15 @@ def run_pipeline(
         "labels": {k: v for k, v in st_label.info().items() if k != "seconds"},
         "scorer": st_scorer.info()["metrics"],
         "table": {m: {k: row.get(k) for k in EVAL_KEYS} for m, row in table.items()},
+        # evaluation rows of the learning curves (frames, eval/att, eval/ttc_p10, ...)
+        "curves": {
+            reward: [
+                {k: v for k, v in row.items() if k == "frames" or k.startswith("eval/")}
+                for row in run["history"]
+                if row.get("eval/att") is not None
+            ]
+            for reward, run in runs.items()
+        },
         "stage_seconds": timings,
         "wall_seconds": time.perf_counter() - t0,
         "c2t_version": version,

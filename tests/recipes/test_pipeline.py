@@ -33,6 +33,10 @@ def test_pipeline_outputs(pipeline_run):
     assert results["records"] > 0 and results["labels"]["decisive"] > 10
     assert 0.0 <= results["scorer"]["val_accuracy"] <= 1.0
     assert sum("cached" in line for line in logs) == 0
+    for reward in ("ext", "c2t"):  # the evaluation rows of the learning curves
+        curve = on_disk["curves"][reward]
+        assert curve and all(r["eval/att"] > 0 and r["frames"] > 0 for r in curve)
+        assert curve[-1]["eval/att"] == pytest.approx(on_disk["table"][f"MAPPO {reward}"]["att"])
 
 
 def test_rerun_is_served_from_the_cache(pipeline_run):
