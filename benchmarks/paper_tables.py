@@ -39,51 +39,8 @@ def _mean_std(values: list[float]) -> tuple[float, float]:
     return float(arr.mean()), float(arr.std(ddof=1)) if len(arr) > 1 else 0.0
 
 
-def plot_seed_curves(scenario: str, runs: list[dict], table: dict) -> Path:
-    """Mean and min-max band over seeds of eval ATT and TTC P10 versus frames, both rewards,
-    with FixedTime and MaxPressure dashed: ``benchmarks/results/curves_<scenario>.png``."""
-    import matplotlib
-
-    matplotlib.use("Agg", force=False)
-    from matplotlib.figure import Figure
-
-    fig = Figure(figsize=(10, 4), dpi=100)
-    axes = fig.subplots(1, 2)
-    for ax, key, label in (
-        (axes[0], "att", "ATT (s, lower is better)"),
-        (axes[1], "ttc_p10", "TTC P10 (s, higher is better)"),
-    ):
-        for reward, style in (("ext", "o-"), ("c2t", "s-")):
-            series = [
-                {float(r["frames"]): float(r[f"eval/{key}"]) for r in run.get(reward, [])}
-                for run in runs
-            ]
-            frames = sorted(set.intersection(*(set(s) for s in series))) if series else []
-            if not frames:
-                continue
-            values = np.array([[s[f] for f in frames] for s in series])
-            line = ax.plot(frames, values.mean(axis=0), style, label=f"MAPPO {reward}")[0]
-            ax.fill_between(
-                frames, values.min(axis=0), values.max(axis=0), color=line.get_color(), alpha=0.2
-            )
-        for name, color in (("FixedTime", "0.5"), ("MaxPressure", "tab:red")):
-            value = table.get(name, {}).get(key)
-            if value is not None and not math.isnan(value):
-                ax.axhline(value, ls="--", color=color, label=name)
-        ax.set_xlabel("frames (env steps)")
-        ax.set_ylabel(label)
-        ax.grid(alpha=0.3)
-        ax.legend(fontsize=8)
-    fig.suptitle(f"{scenario}: MAPPO learning curves, mean and range over {len(runs)} seeds")
-    fig.tight_layout()
-    path = HERE / "results" / f"curves_{scenario}.png"
-    path.parent.mkdir(exist_ok=True)
-    fig.savefig(path)
-    return path
-
-
 def main(argv: list[str] | None = None) -> int:
-    from recipes.pipeline import BUDGETS, run_pipeline
+    from recipes.pipeline import BUDGETS, plot_curves, run_pipeline
 
     parser = argparse.ArgumentParser(
         description=__doc__, formatter_class=argparse.RawDescriptionHelpFormatter
@@ -139,9 +96,15 @@ def main(argv: list[str] | None = None) -> int:
         "budget": args.budget,
         "budget_settings": BUDGETS[args.budget].__dict__,
     }
+    (HERE / "results").mkdir(exist_ok=True)
     for scenario in args.scenarios:
-        seeds = [r for r in curves if r[0] == scenario]
-        path = plot_seed_curves(scenario, [c for _, c in seeds], baselines[scenario])
+        seeds = [c for name, c in curves if name == scenario]
+        path = plot_curves(
+            {reward: [c[reward] for c in seeds] for reward in ("ext", "c2t")},
+            baselines[scenario],
+            HERE / "results" / f"curves_{scenario}.png",
+            f"{scenario}: MAPPO learning curves, mean and range over {len(seeds)} seeds",
+        )
         print(f"curves: {path}")
     (HERE / "results").mkdir(exist_ok=True)
     (HERE / "results" / "paper_tables.json").write_text(

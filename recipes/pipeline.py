@@ -339,7 +339,12 @@ def run_pipeline(
         "c2t_version": version,
     }
     (out / "results.json").write_text(json.dumps(results, indent=2, default=_json_default))
-    plot_curves(runs, baselines, out / "curves.png", scenario)
+    plot_curves(
+        {reward: [rows] for reward, rows in results["curves"].items()},
+        baselines,
+        out / "curves.png",
+        f"C2T pipeline on {scenario}: learning curves",
+    )
     return results
 
 
@@ -357,9 +362,22 @@ def _json_default(value: Any) -> Any:
     return None if math.isnan(value) or math.isinf(value) else value
 
 
-def plot_curves(runs: dict[str, dict], baselines: dict, path: Path, scenario: str) -> Path:
-    """Eval ATT and TTC P10 versus frames for both rewards, baselines as dashed lines."""
+def plot_curves(
+    curves: dict[str, list[list[dict]]], baselines: dict, path: Path, title: str
+) -> Path:
+    """Eval ATT and TTC P10 versus frames for each reward, baselines as dashed lines.
+
+    Args:
+        curves: Per reward (``ext``, ``c2t``), one list of evaluation rows (``frames``,
+            ``eval/att``, ``eval/ttc_p10``) per seed; several seeds draw their mean and a
+            min-max band over the frames all of them have.
+        baselines: ``{controller: eval metrics}``; ``fixedtime`` / ``maxpressure`` (or
+            ``FixedTime`` / ``MaxPressure``) are drawn when present.
+        path: The PNG to write.
+        title: The figure title.
+    """
     import matplotlib
+    import numpy as np
 
     matplotlib.use("Agg", force=False)
     from matplotlib.figure import Figure
@@ -367,24 +385,40 @@ def plot_curves(runs: dict[str, dict], baselines: dict, path: Path, scenario: st
     fig = Figure(figsize=(10, 4), dpi=100)
     axes = fig.subplots(1, 2)
     for ax, key, label in (
-        (axes[0], "eval/att", "ATT (s, lower is better)"),
-        (axes[1], "eval/ttc_p10", "TTC P10 (s, higher is better)"),
+        (axes[0], "att", "ATT (s, lower is better)"),
+        (axes[1], "ttc_p10", "TTC P10 (s, higher is better)"),
     ):
         for reward, style in (("ext", "o-"), ("c2t", "s-")):
-            rows = [r for r in runs[reward]["history"] if key in r and r[key] is not None]
-            frames = [float(r["frames"]) for r in rows]
-            values = [float(r[key]) for r in rows]
-            ax.plot(frames, values, style, label=f"MAPPO {reward}")
-        base_key = key.split("/")[1]
-        for name, color in (("fixedtime", "0.5"), ("maxpressure", "tab:red")):
-            value = baselines[name].get(base_key)
+            series = [
+                {float(r["frames"]): float(r[f"eval/{key}"]) for r in rows if r.get(f"eval/{key}")}
+                for rows in curves.get(reward, [])
+            ]
+            frames = sorted(set.intersection(*(set(x) for x in series))) if series else []
+            if not frames:
+                continue
+            values = np.array([[x[f] for f in frames] for x in series])
+            line = ax.plot(frames, values.mean(axis=0), style, label=f"MAPPO {reward}")[0]
+            if len(series) > 1:
+                ax.fill_between(
+                    frames,
+                    values.min(axis=0),
+                    values.max(axis=0),
+                    color=line.get_color(),
+                    alpha=0.2,
+                )
+        for names, color in (
+            (("fixedtime", "FixedTime"), "0.5"),
+            (("maxpressure", "MaxPressure"), "tab:red"),
+        ):
+            row = next((baselines[n] for n in names if n in baselines), {})
+            value = row.get(key)
             if value is not None and not math.isnan(value):
-                ax.axhline(value, ls="--", color=color, label=name)
+                ax.axhline(value, ls="--", color=color, label=names[0])
         ax.set_xlabel("frames (env steps)")
         ax.set_ylabel(label)
         ax.grid(alpha=0.3)
         ax.legend(fontsize=8)
-    fig.suptitle(f"C2T pipeline on {scenario}: learning curves")
+    fig.suptitle(title)
     fig.tight_layout()
     fig.savefig(path)
     return path
