@@ -29,11 +29,18 @@ def run_meta(**extra: Any) -> dict[str, Any]:
     }
 
 
+def _plain(value: Any) -> Any:
+    try:
+        return float(value)  # NumPy scalars
+    except (TypeError, ValueError):
+        return str(value)
+
+
 def write_results(name: str, meta: dict[str, Any], rows: list[dict[str, Any]]) -> Path:
     """``benchmarks/results/<name>.json`` with ``meta`` and ``rows``."""
     path = HERE / "results" / f"{name}.json"
     path.parent.mkdir(exist_ok=True)
-    path.write_text(json.dumps({**meta, "rows": rows}, indent=2, default=float))
+    path.write_text(json.dumps({**meta, "rows": rows}, indent=2, default=_plain))
     return path
 
 

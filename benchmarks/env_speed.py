@@ -15,17 +15,11 @@ Usage: python benchmarks/env_speed.py [--repeats 3] [--scenarios grid_3x4 jinan_
 from __future__ import annotations
 
 import argparse
-import datetime as dt
-import json
-import platform
 import statistics
-import subprocess
 import time
-from pathlib import Path
 
 import numpy as np
-
-HERE = Path(__file__).resolve().parent
+from _common import append_block, run_meta, write_results
 
 
 def run_episode(env, seed: int) -> tuple[float, int, int]:
@@ -93,33 +87,20 @@ def main(argv: list[str] | None = None) -> int:
             )
     if args.no_write:
         return 0
-    commit = subprocess.run(
-        ["git", "rev-parse", "--short", "HEAD"], capture_output=True, text=True, cwd=HERE
-    ).stdout.strip()
-    meta = {
-        "date": dt.datetime.now(dt.UTC).isoformat(timespec="seconds"),
-        "commit": commit,
-        "machine": f"{platform.machine()} {platform.processor() or ''}".strip(),
-        "cpus": __import__("os").cpu_count(),
-        "python": platform.python_version(),
-    }
-    (HERE / "results").mkdir(exist_ok=True)
-    (HERE / "results" / "env_speed.json").write_text(json.dumps({**meta, "rows": rows}, indent=2))
-    lines = [
-        f"\n### env_speed {meta['date'][:10]} (commit {commit}, {meta['machine']}, "
-        f"{meta['cpus']} cpus, Python {meta['python']})\n",
+    meta = run_meta()
+    write_results("env_speed", meta, rows)
+    table = [
         "| scenario | decision | agents | env steps | agent decisions | wall best (s) | "
         "wall median (s) | decisions/s |",
         "|---|---|---|---|---|---|---|---|",
     ]
     for r in rows:
-        lines.append(
+        table.append(
             f"| {r['scenario']} | {r['decision']} | {r['agents']} | {r['env_steps']} | "
             f"{r['agent_decisions']} | {r['wall_best_s']:.3f} | {r['wall_median_s']:.3f} | "
             f"{r['decisions_per_s']:,.0f} |"
         )
-    with open(HERE / "RESULTS.md", "a") as fh:
-        fh.write("\n".join(lines) + "\n")
+    append_block("env_speed", meta, [table])
     return 0
 
 

@@ -17,17 +17,13 @@ Usage:
 from __future__ import annotations
 
 import argparse
-import datetime as dt
-import json
 import math
-import platform
-import subprocess
 import time
 from pathlib import Path
 
 import numpy as np
+from _common import HERE, append_block, run_meta, write_results
 
-HERE = Path(__file__).resolve().parent
 KEYS = ("att", "aql", "awt", "ttc_p10", "ttc_p25", "harsh_brakes_per_km")
 METHODS = ("FixedTime", "MaxPressure", "MAPPO ext", "MAPPO c2t")
 
@@ -86,16 +82,7 @@ def main(argv: list[str] | None = None) -> int:
 
     if args.no_write:
         return 0
-    commit = subprocess.run(
-        ["git", "rev-parse", "--short", "HEAD"], capture_output=True, text=True, cwd=HERE
-    ).stdout.strip()
-    meta = {
-        "date": dt.datetime.now(dt.UTC).isoformat(timespec="seconds"),
-        "commit": commit,
-        "machine": f"{platform.machine()}, {__import__('os').cpu_count()} cpus",
-        "budget": args.budget,
-        "budget_settings": BUDGETS[args.budget].__dict__,
-    }
+    meta = run_meta(budget=args.budget, budget_settings=BUDGETS[args.budget].__dict__)
     (HERE / "results").mkdir(exist_ok=True)
     for scenario in args.scenarios:
         seeds = [c for name, c in curves if name == scenario]
@@ -106,23 +93,17 @@ def main(argv: list[str] | None = None) -> int:
             f"{scenario}: MAPPO learning curves, mean and range over {len(seeds)} seeds",
         )
         print(f"curves: {path}")
-    (HERE / "results").mkdir(exist_ok=True)
-    (HERE / "results" / "paper_tables.json").write_text(
-        json.dumps({**meta, "rows": rows}, indent=2, default=str)
-    )
+    write_results("paper_tables", meta, rows)
     head = " | ".join(f"{k} mean ± std" for k in KEYS)
-    lines = [
-        f"\n### paper_tables {meta['date'][:10]} (commit {commit}, {meta['machine']}, budget "
-        f"{args.budget}, seeds {args.seeds})\n",
+    table = [
         f"| scenario | method | {head} | wall s per seed |",
         "|---|---|" + "---|" * len(KEYS) + "---|",
     ]
     for r in rows:
         cells = " | ".join(f"{r[k][0]:.2f} ± {r[k][1]:.2f}" for k in KEYS)
-        lines.append(f"| {r['scenario']} | {r['method']} | {cells} | {r['wall_s_per_seed']} |")
-    with open(HERE / "RESULTS.md", "a") as fh:
-        fh.write("\n".join(lines) + "\n")
-    print("\n".join(lines))
+        table.append(f"| {r['scenario']} | {r['method']} | {cells} | {r['wall_s_per_seed']} |")
+    append_block("paper_tables", meta, [table], note=f"budget {args.budget}, seeds {args.seeds}")
+    print("\n".join(table))
     return 0
 
 

@@ -53,7 +53,9 @@ def episode(name: str) -> tuple[list[float], list[np.ndarray]]:
     return times, records
 
 
-def fit_scorers(records: np.ndarray, seed: int = 0) -> dict[str, object]:
+def fit_scorers(
+    records: np.ndarray, seed: int = 0, variants: tuple[str, ...] = VARIANTS
+) -> dict[str, object]:
     """One scorer per variant, fitted on synthetic Bradley-Terry labels of ``records``."""
     from c2t_reward.captions import render_captions
     from c2t_reward.scorer import ScorerConfig, fit
@@ -67,7 +69,7 @@ def fit_scorers(records: np.ndarray, seed: int = 0) -> dict[str, object]:
     labels = np.where(rng.random(3000) < 1.0 / (1.0 + np.exp(-(u[a] - u[b]))), 1, 2)
     captions = render_captions(records)
     out = {}
-    for variant in VARIANTS:
+    for variant in variants:
         out[variant] = fit(
             records[a],
             records[b],

@@ -3,23 +3,21 @@
 Bare env vs ``C2TReward`` (best of 3, interleaved), the wrapper's own time inside ``step()``, the
 per-stream means/stds and the mask activation rate. ``linear``: a fixed linear scorer;
 ``tiny``: a small real scorer (numeric_only) fitted on synthetic labels; ``fusion``: the default
-fusion scorer (captions + numerics) fitted on synthetic labels, scored on its compiled path (what
-``Scorer.score`` runs); ``fusion_torch``: the same scorer on the torch reference path.
+fusion scorer (captions + numerics) fitted on synthetic labels of a MaxPressure episode's records
+(``scorer_inference.fit_scorers``), scored on its compiled path (what ``Scorer.score`` runs);
+``fusion_torch``: the same scorer on the torch reference path.
 Needs C2T_DATA_DIR with jinan_1. Writes benchmarks/results/wrapper_overhead_<scorer>.json and a
 row in benchmarks/RESULTS.md.
 
 usage: python benchmarks/wrapper_overhead.py [linear|tiny|fusion|fusion_torch]
 """
 
-import datetime as dt
 import json
-import platform
-import subprocess
 import sys
 import time
-from pathlib import Path
 
 import numpy as np
+from _common import HERE, append_block, run_meta
 
 import c2t_env
 from c2t_env.controllers import MaxPressureController
@@ -119,35 +117,10 @@ elif scorer_kind in ("fusion", "fusion_torch"):
     import torch
 
     torch.set_num_threads(1)
-    from c2t_reward.captions import render_captions
-    from c2t_reward.records import empty_records
-    from c2t_reward.scorer import ScorerConfig, fit
+    from scorer_inference import episode as mp_episode
+    from scorer_inference import fit_scorers
 
-    rng = np.random.default_rng(0)
-    r = empty_records(600)
-    r["phase"] = rng.integers(0, 4, 600)
-    r["elapsed"] = rng.integers(0, 60, 600)
-    r["queue"] = rng.integers(0, 15, (600, 4))
-    r["pressure"] = r["queue"] - rng.integers(0, 3, (600, 4))
-    r["delay"] = rng.uniform(0, 40, 600)
-    r["throughput"] = rng.integers(0, 20, 600)
-    r["ttc_p10"] = np.where(rng.random(600) < 0.8, rng.uniform(0.5, 30, 600), np.nan)
-    r["ttc_p50"] = r["ttc_p10"] + 5
-    r["harsh_brakes"] = rng.integers(0, 5, 600)
-    r["near_speed"] = rng.uniform(0, 15, 600)
-    r["near_acc"] = rng.uniform(-3, 2, 600)
-    r["near_distance"] = rng.uniform(0, 100, 600)
-    caps = render_captions(r)
-    ia, ib = rng.integers(0, 600, 2000), rng.integers(0, 600, 2000)
-    u = -r["queue"].sum(axis=1) - 0.5 * r["delay"]
-    fused = fit(
-        r[ia],
-        r[ib],
-        [caps[i] for i in ia],
-        [caps[i] for i in ib],
-        np.where(u[ia] > u[ib], 1, 2),
-        config=ScorerConfig(variant="fusion", epochs=3),
-    ).scorer
+    fused = fit_scorers(np.concatenate(mp_episode("jinan_1")[1]), variants=("fusion",))["fusion"]
     backend = "compiled" if scorer_kind == "fusion" else "torch"
 
     class OnBackend:
@@ -203,20 +176,15 @@ out["mask_off_rate"] = round(float((col["c2t/mask"] == 0).mean()), 4)
 out["final_running_mean"] = np.round(wrap_env.rms.mean, 4).tolist()
 out["final_running_std"] = np.round(wrap_env.rms.std, 4).tolist()
 print(json.dumps(out, indent=1))
-here = Path(__file__).resolve().parent
-commit = subprocess.run(
-    ["git", "rev-parse", "--short", "HEAD"], capture_output=True, text=True, cwd=here
-).stdout.strip()
-out["date"] = dt.datetime.now(dt.UTC).isoformat(timespec="seconds")
-out["commit"] = commit
-out["machine"] = f"{platform.machine()}, 2 cpus" if platform.machine() else "unknown"
-(here / "results").mkdir(exist_ok=True)
-(here / "results" / f"wrapper_overhead_{scorer_kind}.json").write_text(json.dumps(out, indent=2))
-with open(here / "RESULTS.md", "a") as fh:
-    fh.write(
-        f"\n### wrapper_overhead {out['date'][:10]} (commit {commit}, {out['machine']})\n\n"
-        "| scorer | env steps | TLC decisions | bare wall best (s) | wrapped wall best (s) | "
-        "wrapper own / env step | mask off rate |\n|---|---|---|---|---|---|---|\n"
-        f"| {scorer_kind} | {n_steps} | {len(rows)} | {tb:.3f} | {tw:.3f} | "
-        f"{out['wrapper_own_pct_of_env_step']} % | {out['mask_off_rate']:.3f} |\n"
-    )
+meta = run_meta()
+out.update(date=meta["date"], commit=meta["commit"], machine=meta["machine"])
+(HERE / "results").mkdir(exist_ok=True)
+(HERE / "results" / f"wrapper_overhead_{scorer_kind}.json").write_text(json.dumps(out, indent=2))
+table = [
+    "| scorer | env steps | TLC decisions | bare wall best (s) | wrapped wall best (s) | "
+    "wrapper own / env step | mask off rate |",
+    "|---|---|---|---|---|---|---|",
+    f"| {scorer_kind} | {n_steps} | {len(rows)} | {tb:.3f} | {tw:.3f} | "
+    f"{out['wrapper_own_pct_of_env_step']} % | {out['mask_off_rate']:.3f} |",
+]
+append_block("wrapper_overhead", meta, [table])

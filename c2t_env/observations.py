@@ -112,6 +112,9 @@ class PressureQueue(Observation):
         self._out_scale = _segment_mean(
             capacity[layout.roadlink_out_lanes], layout.roadlink_out_offsets, n_out
         )
+        # lanes per road link on each side (at least 1), the per-lane means' divisors
+        self._n_in = np.maximum(n_in, 1)
+        self._n_out = np.maximum(n_out, 1)
 
     @property
     def dim(self) -> int:
@@ -122,12 +125,12 @@ class PressureQueue(Observation):
         layout = self.layout
         counts = engine.lane_vehicle_counts().astype(np.float64)
         stopped = engine.lane_waiting_counts().astype(np.float64)
-        n_in = np.maximum(np.diff(layout.roadlink_in_offsets), 1)
-        n_out = np.maximum(np.diff(layout.roadlink_out_offsets), 1)
-        incoming = segment_sums(counts[layout.roadlink_in_lanes], layout.roadlink_in_offsets) / n_in
-        queue = segment_sums(stopped[layout.roadlink_in_lanes], layout.roadlink_in_offsets) / n_in
+        in_lanes, in_offsets = layout.roadlink_in_lanes, layout.roadlink_in_offsets
+        incoming = segment_sums(counts[in_lanes], in_offsets) / self._n_in
+        queue = segment_sums(stopped[in_lanes], in_offsets) / self._n_in
         outgoing = (
-            segment_sums(counts[layout.roadlink_out_lanes], layout.roadlink_out_offsets) / n_out
+            segment_sums(counts[layout.roadlink_out_lanes], layout.roadlink_out_offsets)
+            / self._n_out
         )
         return incoming, queue, outgoing
 

@@ -101,7 +101,7 @@ class CaptionTemplate:
         self.prefix = _padded(prefixes)
         self.suffix = _padded(suffixes)
         self.kind = np.asarray(kinds, dtype=np.int64)
-        self.optional = np.asarray([s.optional for s in SLOTS], dtype=np.bool_)
+        self.optional = _OPTIONAL
         self.none_id = index.get(NONE_TEXT, 1)
         self.yes_id = index.get("yes", 1)
         self.no_id = index.get("no", 1)
@@ -112,6 +112,15 @@ class CaptionTemplate:
         self.words = np.asarray([self.none_id, self.yes_id, self.no_id], dtype=np.int64)
         # Tokens of the longest caption before truncation (every value present).
         self.max_length = int((self.prefix >= 0).sum() + (self.suffix >= 0).sum() + len(SLOTS))
+
+
+#: ``bool[n_slots]``: the slots whose missing value reads ``none``.
+_OPTIONAL = np.asarray([s.optional for s in SLOTS], dtype=np.bool_)
+
+
+def _f32(t) -> np.ndarray:
+    """A torch tensor as a C-contiguous float32 array."""
+    return np.ascontiguousarray(t.detach().cpu().numpy().astype(np.float32))
 
 
 def _lanes(a: np.ndarray) -> np.ndarray:
@@ -595,28 +604,26 @@ class CompiledScorer:
         net = scorer.net
         self.use_captions = cfg.uses_captions
         self.use_numerics = cfg.uses_numerics
-        self.optional = np.asarray([s.optional for s in SLOTS], dtype=np.bool_)
-        self.opt_slots = np.flatnonzero(self.optional).astype(np.int64)
-
-        def arr(t) -> np.ndarray:
-            return np.ascontiguousarray(t.detach().cpu().numpy().astype(np.float32))
-
+        self.optional = _OPTIONAL
+        self.opt_slots = np.flatnonzero(_OPTIONAL).astype(np.int64)
         head1, head2 = net.head[0], net.head[-1]
-        self.head1_w, self.head1_b = arr(head1.weight), arr(head1.bias)
-        self.head2_w, self.head2_b = arr(head2.weight), arr(head2.bias)
-        self.head_weights = arr(net.head_weights)
+        self.head1_w, self.head1_b = _f32(head1.weight), _f32(head1.bias)
+        self.head2_w, self.head2_b = _f32(head2.weight), _f32(head2.bias)
+        self.head_weights = _f32(net.head_weights)
         self.n_heads = len(self.head2_b)
         if self.use_captions:
             self.template = CaptionTemplate(cfg.caption_variant, scorer.tokenizer)
             self.kind = self.template.kind
             self.vocab = len(scorer.tokenizer)
             self.dc = cfg.d_model
-            table = _lanes(arr(net.context.weight))
+            table = _lanes(_f32(net.context.weight))
             self.context = np.concatenate([table, np.zeros((1, LANES), np.float32)])
-            self.value_w = _lanes(arr(net.value_proj.weight).T)
-            self.norm_w, self.norm_b = arr(net.norm.weight), arr(net.norm.bias)
+            self.value_w = _lanes(_f32(net.value_proj.weight).T)
+            self.norm_w, self.norm_b = _f32(net.norm.weight), _f32(net.norm.bias)
             self._build_layouts(
-                int(net.window), _lanes(arr(net.position.weight)), _lanes(arr(net.value_proj.bias))
+                int(net.window),
+                _lanes(_f32(net.position.weight)),
+                _lanes(_f32(net.value_proj.bias)),
             )
         else:
             self.template = None
@@ -702,8 +709,7 @@ class CompiledScorer:
             self.num_w, self.num_b = np.zeros((1, 1), np.float32), np.zeros(1, np.float32)
             return
         lin = net.numeric[0]
-        self.num_w = np.ascontiguousarray(lin.weight.detach().numpy().astype(np.float32))
-        self.num_b = np.ascontiguousarray(lin.bias.detach().numpy().astype(np.float32))
+        self.num_w, self.num_b = _f32(lin.weight), _f32(lin.bias)
         numeric = self.scorer.numeric
         where = {(s.field, s.index if s.index is not None else 0): j for j, s in enumerate(SLOTS)}
         slots, missing, fill, cap = [], [], [], []
@@ -816,8 +822,6 @@ class CompiledScorer:
     def _run(self, records: np.ndarray, heads: bool) -> np.ndarray:
         n = len(records)
         plan = self._plan(records.dtype) if n else None
-        values = np.empty((n, len(SLOTS)), dtype=np.float64)
-        rounded = np.empty_like(values)
         given = plan is None
         if plan is None:
             got = self.slot_values(records) if n else None
@@ -831,6 +835,8 @@ class CompiledScorer:
             records = np.ascontiguousarray(records)
             buf = records.view(np.uint8).reshape(n, records.dtype.itemsize)
             offsets, codes = plan
+            values = np.empty((n, len(SLOTS)), dtype=np.float64)  # _prepare fills both
+            rounded = np.empty_like(values)
         numerics_given = self.use_numerics and not self.numerics_from_slots
         numerics = self.scorer.numeric.transform(records) if numerics_given else _NO_NUMERICS
         out_heads = np.empty((n, self.n_heads), dtype=np.float32)
