@@ -36,6 +36,7 @@ from c2t_env.core.state import (
     Dynamic,
     Static,
 )
+from c2t_env.crossings import build_crosses
 from c2t_env.errors import ConfigError
 from c2t_env.scenarios.network import (
     GO_STRAIGHT,
@@ -48,8 +49,10 @@ from c2t_env.scenarios.network import (
     Scenario,
 )
 
-#: CityFlow's fixed turn speed (m/s) on turning lane links.
-TURN_SPEED = 8.333
+#: CityFlow's fixed turn speed (m/s) on turning lane links (``VehicleInfo::turnSpeed``).
+TURN_SPEED = 8.3333
+#: CityFlow's yield distance (m): a vehicle giving way stops this far before the crossing.
+YIELD_DISTANCE = 5.0
 #: Harsh braking threshold (m/s^2), the paper's a < -3 m/s^2.
 HARSH_BRAKE = -3.0
 #: Speed below which a vehicle counts as stopped / waiting (m/s), as LLMLight and CityFlow.
@@ -256,12 +259,7 @@ class Engine:
         ring_offset = np.concatenate([[0], np.cumsum(capacity)[:-1]]).astype(np.int32)
         self._ring_size = int(capacity.sum())
 
-        # lane links into each lane (merges)
-        order = np.argsort(link_end, kind="stable")
-        lane_in_links = order.astype(np.int32)
-        lane_in_offsets = np.zeros(n_lanes + 1, dtype=np.int32)
-        np.add.at(lane_in_offsets, link_end + 1, 1)
-        lane_in_offsets = np.cumsum(lane_in_offsets).astype(np.int32)
+        self.crosses = build_crosses(net)
         link_type = net.roadlink_type[net.lanelink_roadlink]
         priority = np.select(
             [link_type == GO_STRAIGHT, link_type == TURN_LEFT, link_type == TURN_RIGHT], [0, 1, 2]
@@ -278,13 +276,16 @@ class Engine:
             "lane_index": net.lane_index.astype(np.int32),
             "lane_out_offsets": net.lane_out_offsets.astype(np.int32),
             "lane_out_links": net.lane_out_lanelinks.astype(np.int32),
-            "lane_in_offsets": lane_in_offsets,
-            "lane_in_links": lane_in_links,
             "link_start_lane": link_start.astype(np.int32),
             "link_end_lane": link_end.astype(np.int32),
             "link_roadlink": net.lanelink_roadlink.astype(np.int32),
             "link_is_turn": (link_type != GO_STRAIGHT),
             "link_priority": priority,
+            "link_cross_offsets": self.crosses.link_offsets,
+            "link_cross": self.crosses.link_cross,
+            "link_cross_slot": self.crosses.link_slot,
+            "cross_link": self.crosses.links,
+            "cross_distance": self.crosses.distance,
             "roadlink_signal": roadlink_signal,
             "signal_green_offsets": self.signal_green_offsets,
             "signal_green_phases": self.signal_green_phases,
@@ -392,13 +393,21 @@ class Engine:
         if n_old:
             first_lane[:n_old] = self._veh_first_lane
         routes = self._flow_route[veh_flow[n_old:]]
-        draws = _lane_draws(self._seed, n_old, len(veh_flow))
+        draws = _block_draws(self._seed, 0, n_old, len(veh_flow))
         for j, (rid, u) in enumerate(zip(routes.tolist(), draws.tolist(), strict=True)):
             cands = self._route_first_lanes[rid]
             first_lane[n_old + j] = cands[int(u * len(cands))] if len(cands) > 1 else cands[0]
+        # CityFlow's distinct random priorities (the last tie-break at a crossing)
+        priority = np.empty(len(veh_flow), dtype=np.int64)
+        if n_old:
+            priority[:n_old] = self._veh_priority
+        priority[n_old:] = (
+            _block_draws(self._seed, 1, n_old, len(veh_flow)) * float(2**62)
+        ).astype(np.int64)
         self._veh_flow = veh_flow
         self._veh_step = veh_step
         self._veh_first_lane = first_lane
+        self._veh_priority = priority
         self._horizon_steps = n_steps
         params = np.ascontiguousarray(self.flows.vehicle[veh_flow], dtype=np.float64)
         vmax = params[:, V_MAX_SPEED]
@@ -409,6 +418,7 @@ class Engine:
             yield_steps_yellow=round(self.timing.yellow / self.dt),
             yield_steps_all_red=round(self.timing.all_red / self.dt),
             turn_speed=self.turn_speed,
+            yield_distance=YIELD_DISTANCE,
             harsh_brake=self.harsh_brake,
             stop_speed=STOP_SPEED,
             ttc_bin_width=TTC_BIN_WIDTH,
@@ -420,6 +430,7 @@ class Engine:
             veh_params=params,
             veh_approach=vmax * vmax / params[:, V_USUAL_NEG_ACC] / 2.0 + vmax * self.dt * 2.0,
             veh_inv_max_speed=1.0 / vmax,
+            veh_priority=priority,
         )
         if hasattr(self, "_dyn") and n_old:
             self._dyn = self._grow_dynamic(self._dyn, len(veh_flow))
@@ -427,6 +438,7 @@ class Engine:
     def _new_dynamic(self, n_vehicles: int) -> Dynamic:
         net = self.network
         n_sig = len(self.signal_intersections)
+        n_crosses = self.crosses.n_crosses
         return Dynamic(
             veh_state=np.full(n_vehicles, PENDING, dtype=np.int8),
             veh_drivable=np.full(n_vehicles, -1, dtype=np.int32),
@@ -463,8 +475,14 @@ class Engine:
             ttc_hist=np.zeros(TTC_BINS + 1, dtype=np.int64),
             signal_ttc_hist=np.zeros((n_sig, TTC_BINS + 1), dtype=np.int64),
             signal_interval=np.zeros((n_sig, N_INTERVAL)),
-            veh_merge_prev=np.full(n_vehicles, -1, dtype=np.int32),
-            lane_merge_last=np.full(net.n_lanes, -1, dtype=np.int32),
+            veh_leader=np.full(n_vehicles, -1, dtype=np.int32),
+            veh_gap=np.zeros(n_vehicles),
+            veh_prev_drivable=np.full(n_vehicles, -1, dtype=np.int32),
+            veh_link_enter_step=np.full(n_vehicles, kernels.NOT_ON_LINK, dtype=np.int64),
+            veh_blocker=np.full(n_vehicles, -1, dtype=np.int32),
+            veh_next_blocker=np.full(n_vehicles, -1, dtype=np.int32),
+            cross_notify_veh=np.full((n_crosses, 2), -1, dtype=np.int32),
+            cross_notify_dist=np.zeros((n_crosses, 2)),
             lane_stopped=np.zeros(net.n_lanes, dtype=np.int32),
             lane_wait=np.zeros(net.n_lanes),
             lane_front=np.full(net.n_lanes, -1, dtype=np.int32),
@@ -693,13 +711,15 @@ class Engine:
 _DRAW_BLOCK = 4096
 
 
-def _lane_draws(seed: int, start: int, stop: int) -> np.ndarray:
+def _block_draws(seed: int, stream: int, start: int, stop: int) -> np.ndarray:
     """Uniform draws for vehicles ``start..stop-1``: vehicle ``i`` always gets the same draw for a
-    seed, however far ahead the schedule is laid out (one generator per block of vehicles)."""
+    seed, however far ahead the schedule is laid out (one generator per block of vehicles).
+    ``stream`` 0 draws the first lanes, 1 the crossing priorities."""
     out = np.empty(stop - start)
     for block in range(start // _DRAW_BLOCK, (stop - 1) // _DRAW_BLOCK + 1 if stop > start else 0):
         lo = block * _DRAW_BLOCK
-        values = np.random.default_rng([seed, block]).random(_DRAW_BLOCK)
+        key = [seed, block] if stream == 0 else [seed, block, stream]
+        values = np.random.default_rng(key).random(_DRAW_BLOCK)
         a, b = max(lo, start), min(lo + _DRAW_BLOCK, stop)
         out[a - start : b - start] = values[a - lo : b - lo]
     return out

@@ -1,26 +1,25 @@
 """numba kernels of the microscopic simulator: state arrays in, state arrays out.
 
 One call of :func:`simulate` advances the whole network by ``n_steps`` steps of ``Static.dt``
-seconds. Each step follows CityFlow's order (``REFERENCE.md`` section 1):
+seconds. Each step follows CityFlow's ``Engine::nextStep`` (``REFERENCE.md`` section 1):
 
 1. emission: vehicles whose emission step has come join their first lane's entry buffer;
 2. entry: the head of each entry buffer enters its lane when the lane's tail is farther than
    the tail's length plus the entering vehicle's ``minGap``;
-3. merge order: vehicles on the lane links into each lane are ordered by distance to that lane;
+3. crossings: each junction crossing of two lane links learns, per side, the vehicle nearest to
+   it (:func:`notify_crosses`, CityFlow's ``notifyCross``);
 4. decision: every running vehicle's next speed from the state at the start of the step
-   (synchronous update): CityFlow's safe-speed car following, then the junction rules;
+   (synchronous update): CityFlow's safe-speed car following behind the leader found at the end
+   of the previous step, then the junction rules (red or yellow, a full end lane, the turn speed)
+   and the yield at crossings (:func:`must_yield`, CityFlow's ``Cross::canPass``);
 5. movement: trapezoid position update, transfers between drivables, trip completion;
-6. signals: yellow and all-red timers advance.
-
-Simplification (documented in the README): crossing conflicts inside a junction are not yielded.
-With the datasets' protected left turns and permissive right turns, movements only *merge* inside
-a junction; merges are ordered by distance to the common end lane (ties: straight, then left, then
-right), so vehicles from different lane links into one lane follow each other and never overlap.
+6. leaders: every vehicle's leader and gap from the new positions (:func:`update_leaders`);
+7. signals: yellow and all-red timers advance.
 
 Implementation note: every phase function copies the arrays it uses out of the ``Static`` and
 ``Dynamic`` named tuples into locals before its loops. Touching a tuple of many arrays inside a
 loop makes numba reference-count every member on each iteration, which was measured at ~60x
-slower on this kernel. Helpers called per vehicle take scalars only.
+slower on this kernel. Per-vehicle helpers are inlined and take scalars or plain arrays.
 """
 
 from __future__ import annotations
@@ -31,20 +30,20 @@ import numpy as np
 from numba import njit
 
 from c2t_env.core.state import (
-    C_ARRIVAL_CLAMPS,
-    C_CLAMPS,
     C_DILEMMA,
     C_EMITTED,
     C_FINISHED,
+    C_FOLLOW_OVERLAPS,
     C_HARSH,
+    C_MERGE_OVERLAPS,
     C_NEXT_EMIT,
-    C_OVERLAPS,
     C_RED_RUNS,
     C_RUNNING,
     C_STEP,
     C_TTC_SAMPLES,
     C_VEHICLE_STEPS,
     C_WAITING,
+    C_YIELDS,
     FINISHED,
     GREEN,
     I_DELAY,
@@ -79,9 +78,9 @@ from c2t_env.scenarios.network import (
 )
 
 EPS = 1e-8  # CityFlow's epsilon in the stop-before rule
+NOT_ON_LINK = 2147483647  # veh_link_enter_step off lane links: CityFlow's numeric_limits<int>::max
 FLAG_MOVED = 1  # veh_flags bit: the vehicle has moved once (a later stop counts as a stop)
 FLAG_HARSH = 2  # veh_flags bit: the vehicle braked harshly in the previous step
-MAX_MERGE_LINKS = 16  # lane links merged into one lane; more are not ordered (never in datasets)
 MAX_PATH_LOOKAHEAD = 64  # drivables a leader search may cross (the distance limit ends it first)
 
 _jit = njit(cache=True, error_model="numpy", nogil=True)
@@ -327,12 +326,25 @@ def enter_vehicles(st, dy):
     speed = dy.veh_speed
     acc = dy.veh_acc
     counters = dy.counters
-    for lane in range(st.n_lanes):
+    n_lanes = st.n_lanes
+    length = st.drv_length
+    out_off = st.lane_out_offsets
+    out_links = st.lane_out_links
+    link_end = st.link_end_lane
+    approach = st.veh_approach
+    prev_drivable = dy.veh_prev_drivable
+    link_enter = dy.veh_link_enter_step
+    blocker = dy.veh_blocker
+    next_blocker = dy.veh_next_blocker
+    leader_of = dy.veh_leader
+    gap_of = dy.veh_gap
+    for lane in range(n_lanes):
         if wait_count[lane] == 0:
             continue
         v = wait_head[lane]
         n = ring_count[lane]
         cap = ring_capacity[lane]
+        tail = -1
         if n > 0:
             tail = ring[ring_offset[lane] + wrap(ring_head[lane] + n - 1, cap)]
             if dis[tail] <= params[tail, V_LENGTH] + params[v, V_MIN_GAP]:
@@ -358,100 +370,415 @@ def enter_vehicles(st, dy):
         dis[v] = 0.0
         speed[v] = 0.0
         acc[v] = 0.0
+        prev_drivable[v] = -1
+        link_enter[v] = NOT_ON_LINK
+        blocker[v] = -1
+        next_blocker[v] = -1
+        if n > 0:
+            leader_of[v] = tail
+            gap_of[v] = dis[tail] - params[tail, V_LENGTH]
+        else:
+            leader, gap = path_leader(
+                v,
+                lane,
+                0.0,
+                n_lanes,
+                max_lanes,
+                length,
+                ring,
+                ring_offset,
+                ring_capacity,
+                ring_head,
+                ring_count,
+                out_off,
+                out_links,
+                link_end,
+                lane_index,
+                route_link_table,
+                route_link_offsets,
+                route_offsets,
+                veh_route,
+                next_link,
+                route_pos,
+                dis,
+                params,
+                approach[v],
+            )
+            leader_of[v] = leader
+            gap_of[v] = gap
         counters[C_WAITING] -= 1
         counters[C_RUNNING] += 1
 
 
+@_inline
+def path_leader(
+    v,
+    d,
+    dis_v,
+    n_lanes,
+    max_lanes,
+    length,
+    ring,
+    ring_offset,
+    ring_capacity,
+    ring_head,
+    ring_count,
+    out_off,
+    out_links,
+    link_end,
+    lane_index,
+    route_link_table,
+    route_link_offsets,
+    route_offsets,
+    veh_route,
+    next_link_of,
+    route_pos_of,
+    dis,
+    params,
+    horizon,
+):
+    """CityFlow's leader search for the front vehicle of a drivable (``updateLeaderAndGap``).
+
+    Walks the vehicle's path from drivable ``d`` (``dis_v`` metres into it): at a lane link the
+    last vehicle of *every* lane link out of the same start lane (they overlap at their start), at
+    a lane its last vehicle; stops at the first drivable that holds one, or once the distance
+    covered exceeds ``horizon``. Returns ``(leader, gap)``, leader -1 when none.
+    """
+    leader = -1
+    gap = 0.0
+    cur = d
+    rpos = route_pos_of[v]
+    dist = length[d] - dis_v
+    for _ in range(MAX_PATH_LOOKAHEAD):
+        if cur < n_lanes:
+            if cur == d:
+                nl = next_link_of[v]
+            else:
+                nl = route_link(
+                    route_link_table,
+                    route_link_offsets,
+                    route_offsets,
+                    max_lanes,
+                    veh_route[v],
+                    rpos,
+                    lane_index[cur],
+                )
+            if nl < 0:
+                break
+            nxt = n_lanes + nl
+            npos = rpos
+            start = cur
+            for j in range(out_off[start], out_off[start + 1]):
+                dj = n_lanes + out_links[j]
+                cj = ring_count[dj]
+                if cj > 0:
+                    u = ring[ring_offset[dj] + wrap(ring_head[dj] + cj - 1, ring_capacity[dj])]
+                    g = dist + dis[u] - params[u, V_LENGTH]
+                    if leader < 0 or g < gap:
+                        leader = u
+                        gap = g
+            if leader >= 0:
+                break
+        else:
+            nxt = link_end[cur - n_lanes]
+            npos = rpos + 1
+            cj = ring_count[nxt]
+            if cj > 0:
+                u = ring[ring_offset[nxt] + wrap(ring_head[nxt] + cj - 1, ring_capacity[nxt])]
+                leader = u
+                gap = dist + dis[u] - params[u, V_LENGTH]
+                break
+        dist += length[nxt]
+        if dist > horizon:
+            break
+        cur = nxt
+        rpos = npos
+    return leader, gap
+
+
 @_jit
-def order_merges(st, dy):
-    """Order the vehicles about to merge into each lane by their distance to that lane.
+def update_leaders(st, dy):
+    """Every running vehicle's leader and gap, from the positions after this step's movement.
 
-    The merge of a lane holds the vehicles on the lane links into it and, for each of those links,
-    the front vehicle of its start lane when that vehicle will take the link, the link is not red
-    and the vehicle is within its junction-approach distance (so two vehicles from different
-    approaches never reach the lane in the same step unaware of each other).
+    As CityFlow's ``updateLeaderAndGap``: the vehicle ahead on the same drivable, or for a
+    drivable's front vehicle the first one found along its path (:func:`path_leader`). Also
+    commits the blockers decided this step (a blocker that left the network is dropped).
+    """
+    n_lanes = st.n_lanes
+    max_lanes = st.max_lanes
+    length = st.drv_length
+    ring = dy.ring
+    ring_offset = st.ring_offset
+    ring_capacity = st.ring_capacity
+    ring_head = dy.ring_head
+    ring_count = dy.ring_count
+    out_off = st.lane_out_offsets
+    out_links = st.lane_out_links
+    link_end = st.link_end_lane
+    lane_index = st.lane_index
+    route_offsets = st.route_offsets
+    route_link_offsets = st.route_link_offsets
+    route_link_table = st.route_link_table
+    veh_route = st.veh_route
+    params = st.veh_params
+    approach = st.veh_approach
+    dis = dy.veh_dis
+    next_link_of = dy.veh_next_link
+    route_pos_of = dy.veh_route_pos
+    leader_of = dy.veh_leader
+    gap_of = dy.veh_gap
+    state = dy.veh_state
+    blocker = dy.veh_blocker
+    next_blocker = dy.veh_next_blocker
+    for d in range(length.shape[0]):
+        n = ring_count[d]
+        base = ring_offset[d]
+        cap = ring_capacity[d]
+        head = ring_head[d]
+        prev = -1
+        for k in range(n):
+            v = ring[base + wrap(head + k, cap)]
+            b = next_blocker[v]
+            blocker[v] = b if b < 0 or state[b] == RUNNING else -1
+            if prev >= 0:
+                leader_of[v] = prev
+                gap_of[v] = dis[prev] - params[prev, V_LENGTH] - dis[v]
+            else:
+                leader, gap = path_leader(
+                    v,
+                    d,
+                    dis[v],
+                    n_lanes,
+                    max_lanes,
+                    length,
+                    ring,
+                    ring_offset,
+                    ring_capacity,
+                    ring_head,
+                    ring_count,
+                    out_off,
+                    out_links,
+                    link_end,
+                    lane_index,
+                    route_link_table,
+                    route_link_offsets,
+                    route_offsets,
+                    veh_route,
+                    next_link_of,
+                    route_pos_of,
+                    dis,
+                    params,
+                    approach[v],
+                )
+                leader_of[v] = leader
+                gap_of[v] = gap
+            prev = v
 
-    Writes ``veh_merge_prev`` (the vehicle just ahead in the merge, -1 for the first or for a
-    vehicle in no merge) and ``lane_merge_last`` (the last vehicle of each merge, -1 if none).
+
+@_inline
+def notify(notify_veh, notify_dist, c, slot, v, distance):
+    notify_veh[c, slot] = v
+    notify_dist[c, slot] = distance
+
+
+@_jit
+def notify_crosses(st, dy):
+    """Register at every junction crossing the vehicle nearest to it on each of its lane links.
+
+    CityFlow's ``notifyCross``. For each lane link, its crosses are taken from the link's end
+    backwards and given, in turn, to: the last vehicle of the end lane if it came from this link
+    and its tail has not yet cleared the cross (a negative distance: metres past the cross);
+    each vehicle on the link, front first, until its tail is past the cross; and, while the link
+    is green, the front vehicle of the start lane if it will take the link (distance to the
+    cross, however far it is). A cross keeps, per side, one vehicle and its distance.
     """
     n_lanes = st.n_lanes
     length = st.drv_length
-    in_off = st.lane_in_offsets
-    in_links = st.lane_in_links
+    cross_off = st.link_cross_offsets
+    link_cross = st.link_cross
+    link_slot = st.link_cross_slot
+    cross_dist = st.cross_distance
     link_start = st.link_start_lane
+    link_end = st.link_end_lane
     link_rl = st.link_roadlink
-    prio = st.link_priority
+    params = st.veh_params
     ring = dy.ring
     ring_offset = st.ring_offset
     ring_capacity = st.ring_capacity
     ring_head = dy.ring_head
     ring_count = dy.ring_count
     dis = dy.veh_dis
-    next_link = dy.veh_next_link
+    prev_drivable = dy.veh_prev_drivable
+    next_link_of = dy.veh_next_link
     light = dy.roadlink_light
-    merge_prev = dy.veh_merge_prev
-    merge_last = dy.lane_merge_last
-    veh_approach = st.veh_approach
-    pos = np.zeros(MAX_MERGE_LINKS, dtype=np.int64)
-    count = np.zeros(MAX_MERGE_LINKS, dtype=np.int64)
-    extra = np.zeros(MAX_MERGE_LINKS, dtype=np.int64)
-    # vehicles in no merge this step must not keep last step's leader
-    for d in range(n_lanes):
-        if ring_count[d] > 0:
-            merge_prev[ring[ring_offset[d] + ring_head[d]]] = -1
-    for d in range(n_lanes, length.shape[0]):
-        for k in range(ring_count[d]):
-            merge_prev[ring[ring_offset[d] + wrap(ring_head[d] + k, ring_capacity[d])]] = -1
-    for lane in range(n_lanes):
-        lo = in_off[lane]
-        k_links = min(in_off[lane + 1] - lo, MAX_MERGE_LINKS)
-        total = 0
-        for j in range(k_links):
-            link = in_links[lo + j]
-            count[j] = ring_count[n_lanes + link]
-            pos[j] = 0
-            extra[j] = -1
-            start = link_start[link]
-            if ring_count[start] > 0 and light[link_rl[link]] != RED:
-                f = ring[ring_offset[start] + ring_head[start]]
-                if next_link[f] == link and length[start] - dis[f] <= veh_approach[f]:
-                    extra[j] = f
-                    count[j] += 1
-            total += count[j]
-        if total == 0:
-            merge_last[lane] = -1
+    notify_veh = dy.cross_notify_veh
+    notify_dist = dy.cross_notify_dist
+    notify_veh[:] = -1
+    for link in range(link_start.shape[0]):
+        lo = cross_off[link]
+        r = cross_off[link + 1] - 1
+        if r < lo:
             continue
-        prev = -1
-        for _ in range(total):
-            best_j = -1
-            best_v = -1
-            best_rem = 0.0
-            for j in range(k_links):
-                if pos[j] >= count[j]:
-                    continue
-                link = in_links[lo + j]
-                d = n_lanes + link
-                if pos[j] < ring_count[d]:
-                    v = ring[ring_offset[d] + wrap(ring_head[d] + pos[j], ring_capacity[d])]
-                    rem = length[d] - dis[v]
-                else:
-                    v = extra[j]
-                    rem = length[link_start[link]] - dis[v] + length[d]
-                if best_j < 0 or merge_key_before(
-                    rem,
-                    prio[link],
-                    link,
-                    best_rem,
-                    prio[in_links[lo + best_j]],
-                    in_links[lo + best_j],
-                ):
-                    best_j = j
-                    best_v = v
-                    best_rem = rem
-            pos[best_j] += 1
-            merge_prev[best_v] = prev
-            prev = best_v
-        merge_last[lane] = prev
+        d = n_lanes + link
+        link_len = length[d]
+        # the end lane's last vehicle, still partly on this link
+        e = link_end[link]
+        ce = ring_count[e]
+        if ce > 0:
+            u = ring[ring_offset[e] + wrap(ring_head[e] + ce - 1, ring_capacity[e])]
+            if prev_drivable[u] == d:
+                tail = dis[u] - params[u, V_LENGTH]
+                while r >= lo:
+                    c = link_cross[r]
+                    slot = link_slot[r]
+                    to_end = link_len - cross_dist[c, slot]
+                    if to_end + tail < 0.0:
+                        notify(notify_veh, notify_dist, c, slot, u, -(dis[u] + to_end))
+                        r -= 1
+                    else:
+                        break
+        # the vehicles on the link, front first
+        base = ring_offset[d]
+        cap = ring_capacity[d]
+        head = ring_head[d]
+        for k in range(ring_count[d]):
+            u = ring[base + wrap(head + k, cap)]
+            at = dis[u]
+            while r >= lo:
+                c = link_cross[r]
+                slot = link_slot[r]
+                cd = cross_dist[c, slot]
+                if at > cd and at - cd - params[u, V_LENGTH] > 0.0:
+                    break  # this vehicle has cleared the cross: the next one may not have
+                notify(notify_veh, notify_dist, c, slot, u, cd - at)
+                r -= 1
+        # the front vehicle of the start lane, when it will take this link on green
+        s = link_start[link]
+        if r >= lo and ring_count[s] > 0 and light[link_rl[link]] == GREEN:
+            f = ring[ring_offset[s] + ring_head[s]]
+            if next_link_of[f] == link:
+                to_start = length[s] - dis[f]
+                while r >= lo:
+                    c = link_cross[r]
+                    slot = link_slot[r]
+                    notify(notify_veh, notify_dist, c, slot, f, to_start + cross_dist[c, slot])
+                    r -= 1
+
+
+@_inline
+def distance_until_speed(speed, target, acc, dt):
+    """CityFlow's ``getDistanceUntilSpeed`` (sic: its first stage divides ``acc`` by ``dt``)."""
+    if target <= speed:
+        return 0.0
+    steps = math.floor((target - speed) / acc / dt)
+    reached = speed + steps * acc / dt
+    distance = (speed + reached) * (steps * dt) / 2.0
+    if reached < target:
+        distance += (reached + target) * dt / 2.0
+    return distance
+
+
+@_inline
+def reach_steps(speed, distance, target, acc, dt):
+    """CityFlow's ``getReachSteps``: steps to cover ``distance`` accelerating at ``acc`` up to
+    ``target`` (sic: ``ceil(distance / speed)`` when already faster, whatever ``dt`` is)."""
+    if distance <= 0.0:
+        return 0
+    if speed > target:
+        return math.ceil(distance / speed)
+    until = distance_until_speed(speed, target, acc, dt)
+    if until > distance:
+        return math.ceil((math.sqrt(speed * speed + 2.0 * acc * distance) - speed) / acc / dt)
+    return math.ceil((target - speed) / acc / dt) + math.ceil((distance - until) / target / dt)
+
+
+@_inline
+def can_yield(distance, speed, max_neg, length, yield_distance):
+    """CityFlow's ``Vehicle::canYield``: can stop ``yield_distance`` before a point ``distance``
+    ahead, or is wholly past it (``distance < -length``)."""
+    if distance > 0.0:
+        return 0.5 * speed * speed / max_neg < distance - yield_distance
+    return distance < 0.0 and distance + length < 0.0
+
+
+@_inline
+def must_yield(
+    v,
+    link,
+    d1,
+    foe,
+    foe_link,
+    d2,
+    speed_of,
+    params,
+    prio,
+    link_turn,
+    turn_speed,
+    link_enter,
+    priority,
+    blocker,
+    dt,
+    yield_distance,
+):
+    """True where vehicle ``v`` (``d1`` m before a cross on ``link``) must give way to ``foe``
+    (notified ``d2`` m before it on ``foe_link``): CityFlow's ``Cross::canPass``, negated.
+
+    The one that cannot stop any more goes; otherwise the higher link type (straight, then left,
+    then right) goes, unless the lower one would arrive first; between equal types the earlier
+    arrival (in steps), then the earlier entry into the junction, then the nearer, then the
+    higher random priority. A wait that would close a cycle of blockers is a deadlock: it goes.
+    """
+    sv = speed_of[v]
+    if not can_yield(d1, sv, params[v, V_MAX_NEG_ACC], params[v, V_LENGTH], yield_distance):
+        return False
+    sf = speed_of[foe]
+    foe_len = params[foe, V_LENGTH]
+    result = 0
+    if not can_yield(d2, sf, params[foe, V_MAX_NEG_ACC], foe_len, yield_distance):
+        result = 1
+    else:
+        p1 = prio[link]
+        p2 = prio[foe_link]
+        if p1 < p2:
+            result = -1
+        elif d2 > 0.0:
+            foe_steps = reach_steps(
+                sf,
+                d2,
+                turn_speed if link_turn[foe_link] else params[foe, V_MAX_SPEED],
+                params[foe, V_USUAL_POS_ACC],
+                dt,
+            )
+            my_steps = reach_steps(
+                sv,
+                d1,
+                turn_speed if link_turn[link] else params[v, V_MAX_SPEED],
+                params[v, V_USUAL_POS_ACC],
+                dt,
+            )
+            if foe_steps > my_steps:
+                result = -1
+            elif p1 > p2 or foe_steps < my_steps:
+                result = 1
+            elif link_enter[v] != link_enter[foe]:
+                result = -1 if link_enter[v] < link_enter[foe] else 1
+            elif d1 != d2:
+                result = -1 if d1 < d2 else 1
+            else:
+                result = -1 if priority[v] > priority[foe] else 1
+        else:
+            result = -1 if d2 + foe_len < 0.0 else 1
+    if result == -1:
+        return False
+    # the foe's chain of blockers: a cycle means everybody waits for everybody
+    fast = foe
+    slow = foe
+    while fast >= 0 and blocker[fast] >= 0:
+        slow = blocker[slow]
+        fast = blocker[blocker[fast]]
+        if slow == fast:
+            return False
+    return True
 
 
 @_jit
@@ -459,8 +786,8 @@ def decide_speeds(st, dy):
     """Next speed of every running vehicle, from the state at the start of the step."""
     dt = st.dt
     n_lanes = st.n_lanes
-    max_lanes = st.max_lanes
     turn_speed = st.turn_speed
+    yield_distance = st.yield_distance
     length = st.drv_length
     drv_max_speed = st.drv_max_speed
     owner_of = st.drv_owner
@@ -469,25 +796,28 @@ def decide_speeds(st, dy):
     ring_capacity = st.ring_capacity
     ring_head = dy.ring_head
     ring_count = dy.ring_count
-    lane_index = st.lane_index
-    out_off = st.lane_out_offsets
-    out_links = st.lane_out_links
     link_end = st.link_end_lane
     link_rl = st.link_roadlink
     link_turn = st.link_is_turn
-    route_offsets = st.route_offsets
-    route_link_offsets = st.route_link_offsets
-    route_link_table = st.route_link_table
-    veh_route = st.veh_route
+    prio = st.link_priority
+    cross_off = st.link_cross_offsets
+    link_cross = st.link_cross
+    link_slot = st.link_cross_slot
+    cross_dist = st.cross_distance
+    cross_link = st.cross_link
+    priority = st.veh_priority
     params = st.veh_params
     dis = dy.veh_dis
     speed_of = dy.veh_speed
-    route_pos_of = dy.veh_route_pos
     next_link_of = dy.veh_next_link
-    drivable_of = dy.veh_drivable
     next_speed = dy.veh_next_speed
-    merge_prev = dy.veh_merge_prev
-    merge_last = dy.lane_merge_last
+    leader_of = dy.veh_leader
+    gap_of = dy.veh_gap
+    blocker = dy.veh_blocker
+    next_blocker = dy.veh_next_blocker
+    link_enter = dy.veh_link_enter_step
+    notify_veh = dy.cross_notify_veh
+    notify_dist = dy.cross_notify_dist
     light = dy.roadlink_light
     ttc_hist = dy.ttc_hist
     sig_ttc = dy.signal_ttc_hist
@@ -512,101 +842,12 @@ def decide_speeds(st, dy):
             speed = speed_of[v]
             vmax = params[v, V_MAX_SPEED]
             vn = min(vmax, speed + params[v, V_MAX_POS_ACC] * dt, drv_max_speed[d])
-
-            # ---- leader and gap
-            leader = -1
-            gap = 0.0
-            if is_link:
-                # the merge order covers this link's own queue and the sibling links
-                u = merge_prev[v]
-                if u >= 0:
-                    u_d = drivable_of[u]
-                    rem_u = length[u_d] - dis[u]
-                    if u_d < n_lanes:  # a vehicle about to enter its own link into the lane
-                        rem_u += length[n_lanes + next_link_of[u]]
-                    leader = u
-                    gap = (d_len - dis[v]) - rem_u - params[u, V_LENGTH]
-            elif k > 0:
-                leader = ring[base + wrap(head + k - 1, cap)]
-                gap = dis[leader] - params[leader, V_LENGTH] - dis[v]
-            if leader < 0 and k == 0:
-                # search ahead along the path, as CityFlow does for a drivable's front vehicle
-                horizon = veh_approach[v]
-                cur = d
-                rpos = route_pos_of[v]
-                dist = d_len - dis[v]
-                for _ in range(MAX_PATH_LOOKAHEAD):
-                    # next drivable on the path
-                    if cur < n_lanes:
-                        if cur == d:
-                            nl = next_link_of[v]
-                        else:
-                            nl = route_link(
-                                route_link_table,
-                                route_link_offsets,
-                                route_offsets,
-                                max_lanes,
-                                veh_route[v],
-                                rpos,
-                                lane_index[cur],
-                            )
-                        if nl < 0:
-                            break
-                        nxt = n_lanes + nl
-                        npos = rpos
-                    else:
-                        nxt = link_end[cur - n_lanes]
-                        npos = rpos + 1
-                    if nxt >= n_lanes:
-                        # every lane link leaving this lane: they overlap at their start
-                        for j in range(out_off[cur], out_off[cur + 1]):
-                            dj = n_lanes + out_links[j]
-                            cj = ring_count[dj]
-                            if cj > 0:
-                                u = ring[
-                                    ring_offset[dj]
-                                    + wrap(ring_head[dj] + cj - 1, ring_capacity[dj])
-                                ]
-                                g = dist + dis[u] - params[u, V_LENGTH]
-                                if leader < 0 or g < gap:
-                                    leader = u
-                                    gap = g
-                        # the last vehicle merging into the same end lane from another lane
-                        rem_me = dist + length[nxt]
-                        u = merge_prev[v] if cur == d else -1
-                        if u < 0:
-                            u = merge_last[link_end[nxt - n_lanes]]
-                        while u >= 0:
-                            u_d = drivable_of[u]
-                            rem_u = length[u_d] - dis[u]
-                            if u_d < n_lanes:
-                                rem_u += length[n_lanes + next_link_of[u]]
-                            if u != v and rem_u < rem_me:
-                                g = rem_me - rem_u - params[u, V_LENGTH]
-                                if leader < 0 or g < gap:
-                                    leader = u
-                                    gap = g
-                                break
-                            u = merge_prev[u]
-                        if leader >= 0:
-                            break
-                    else:
-                        cj = ring_count[nxt]
-                        if cj > 0:
-                            u = ring[
-                                ring_offset[nxt] + wrap(ring_head[nxt] + cj - 1, ring_capacity[nxt])
-                            ]
-                            leader = u
-                            gap = dist + dis[u] - params[u, V_LENGTH]
-                            break
-                    dist += length[nxt]
-                    if dist > horizon:
-                        break
-                    cur = nxt
-                    rpos = npos
+            next_blocker[v] = -1
 
             # ---- car following and rear-end TTC
+            leader = leader_of[v]
             if leader >= 0:
+                gap = gap_of[v]
                 lead_speed = speed_of[leader]
                 vn = min(
                     vn,
@@ -631,54 +872,101 @@ def decide_speeds(st, dy):
                     if owner >= 0:
                         sig_ttc[owner, b] += 1
 
-            # ---- junction ahead: red/yellow, full end lane, turn speed
-            if not is_link:
+            # ---- junction: red/yellow, full end lane, turn speed, then the crossings
+            if is_link:
+                link = d - n_lanes
+                to_link_start = dis[v]
+            else:
                 link = next_link_of[v]
-                if link >= 0:
-                    distance = d_len - dis[v]
-                    if distance <= veh_approach[v]:
-                        lt = light[link_rl[link]]
-                        blocked = lt != GREEN
-                        if not blocked:
-                            e = link_end[link]
-                            ce = ring_count[e]
-                            if ce > 0:
-                                t = ring[
-                                    ring_offset[e] + wrap(ring_head[e] + ce - 1, ring_capacity[e])
-                                ]
-                                can_enter = (
-                                    dis[t] > params[t, V_LENGTH] + params[v, V_LENGTH]
-                                    or speed_of[t] >= 2.0
-                                )
-                                blocked = not can_enter
-                        stopping = False
-                        if blocked:
-                            if speed * speed / (2.0 * params[v, V_MAX_NEG_ACC]) > distance:
-                                if lt != GREEN:  # cannot stop any more: it goes on
-                                    counters[C_DILEMMA] += 1
-                                    if owner >= 0:
-                                        sig_iv[owner, I_DILEMMA] += 1.0
-                            else:
-                                stopping = True
-                                vn = min(
-                                    vn,
-                                    stop_before_speed(
-                                        speed,
-                                        params[v, V_USUAL_POS_ACC],
-                                        params[v, V_USUAL_NEG_ACC],
-                                        params[v, V_MAX_NEG_ACC],
-                                        distance,
-                                        dt,
-                                    ),
-                                )
-                        if not stopping and link_turn[link]:
-                            vn = min(vn, turn_speed)
+                if link < 0:
+                    next_speed[v] = max(vn, speed - params[v, V_MAX_NEG_ACC] * dt)
+                    continue
+                distance = d_len - dis[v]
+                if distance > veh_approach[v]:
+                    next_speed[v] = max(vn, speed - params[v, V_MAX_NEG_ACC] * dt)
+                    continue
+                to_link_start = -distance
+                lt = light[link_rl[link]]
+                blocked = lt != GREEN
+                if not blocked:
+                    e = link_end[link]
+                    ce = ring_count[e]
+                    if ce > 0:
+                        t = ring[ring_offset[e] + wrap(ring_head[e] + ce - 1, ring_capacity[e])]
+                        can_enter = (
+                            dis[t] > params[t, V_LENGTH] + params[v, V_LENGTH] or speed_of[t] >= 2.0
+                        )
+                        blocked = not can_enter
+                if blocked:
+                    if speed * speed / (2.0 * params[v, V_MAX_NEG_ACC]) > distance:
+                        if lt != GREEN:  # cannot stop any more: it goes on
+                            counters[C_DILEMMA] += 1
+                            if owner >= 0:
+                                sig_iv[owner, I_DILEMMA] += 1.0
+                    else:
+                        vn = min(
+                            vn,
+                            stop_before_speed(
+                                speed,
+                                params[v, V_USUAL_POS_ACC],
+                                params[v, V_USUAL_NEG_ACC],
+                                params[v, V_MAX_NEG_ACC],
+                                distance,
+                                dt,
+                            ),
+                        )
+                        next_speed[v] = max(vn, speed - params[v, V_MAX_NEG_ACC] * dt)
+                        continue
+                if link_turn[link]:
+                    vn = min(vn, turn_speed)
+            for j in range(cross_off[link], cross_off[link + 1]):
+                c = link_cross[j]
+                slot = link_slot[j]
+                on_link = cross_dist[c, slot]
+                if on_link < to_link_start:
+                    continue  # already past it
+                foe = notify_veh[c, 1 - slot]
+                if foe < 0:
+                    continue
+                d1 = on_link - to_link_start
+                if must_yield(
+                    v,
+                    link,
+                    d1,
+                    foe,
+                    cross_link[c, 1 - slot],
+                    notify_dist[c, 1 - slot],
+                    speed_of,
+                    params,
+                    prio,
+                    link_turn,
+                    turn_speed,
+                    link_enter,
+                    priority,
+                    blocker,
+                    dt,
+                    yield_distance,
+                ):
+                    vn = min(
+                        vn,
+                        stop_before_speed(
+                            speed,
+                            params[v, V_USUAL_POS_ACC],
+                            params[v, V_USUAL_NEG_ACC],
+                            params[v, V_MAX_NEG_ACC],
+                            d1 - yield_distance,
+                            dt,
+                        ),
+                    )
+                    next_blocker[v] = foe
+                    counters[C_YIELDS] += 1
+                    break
 
             next_speed[v] = max(vn, speed - params[v, V_MAX_NEG_ACC] * dt)
 
 
 @_jit
-def move_vehicles(st, dy, now):
+def move_vehicles(st, dy, step, now):
     """Trapezoid position update, per-vehicle statistics and transfers between drivables."""
     dt = st.dt
     n_lanes = st.n_lanes
@@ -727,6 +1015,8 @@ def move_vehicles(st, dy, now):
     move_key = dy.move_key
     inv_vmax = st.veh_inv_max_speed
     inv_drv = st.drv_inv_max_speed
+    prev_drivable = dy.veh_prev_drivable
+    link_enter = dy.veh_link_enter_step
 
     n_moves = 0
     speed_sum = 0.0
@@ -744,10 +1034,10 @@ def move_vehicles(st, dy, now):
         cap = ring_capacity[d]
         head = ring_head[d]
         n_leave = 0
+        leave_prefix = True  # the leaving vehicles are the first n_leave of the ring
         leader_stays = False
         leader_dis = 0.0
         leader_len = 0.0
-        leader_speed = 0.0
         for k in range(n):
             v = ring[base + wrap(head + k, cap)]
             speed = speed_of[v]
@@ -759,11 +1049,8 @@ def move_vehicles(st, dy, now):
                 delta = (speed + vn) * dt / 2.0
             new_dis = dis[v] + delta
             if k > 0 and leader_stays and new_dis > leader_dis - leader_len:
-                # never drive into the leader on the same drivable
-                new_dis = max(leader_dis - leader_len, dis[v])
-                delta = new_dis - dis[v]
-                vn = min(vn, leader_speed)
-                counters[C_CLAMPS] += 1
+                # as in CityFlow, nothing stops a vehicle from overlapping its leader; counted
+                counters[C_FOLLOW_OVERLAPS] += 1
             # statistics of this vehicle-step
             acc = (vn - speed) / dt
             flags = flags_of[v]
@@ -803,13 +1090,23 @@ def move_vehicles(st, dy, now):
             leader_stays = new_dis <= d_len
             leader_dis = new_dis
             leader_len = params[v, V_LENGTH]
-            leader_speed = vn
             if not leader_stays:
+                if n_leave < k:
+                    leave_prefix = False
                 n_leave += 1
                 move_vehicle[n_moves] = v
                 n_moves += 1
         if n_leave > 0:
-            ring_head[d] = wrap(head + n_leave, cap)
+            if leave_prefix:
+                ring_head[d] = wrap(head + n_leave, cap)
+            else:
+                # an overlapping vehicle left past the one ahead of it: keep the rest in order
+                kept = 0
+                for k in range(n):
+                    u = ring[base + wrap(head + k, cap)]
+                    if dis[u] <= d_len:
+                        ring[base + wrap(head + kept, cap)] = u
+                        kept += 1
             ring_count[d] = n - n_leave
     counters[C_VEHICLE_STEPS] += counters[C_RUNNING]
     totals[T_SPEED_SUM] += speed_sum
@@ -858,6 +1155,8 @@ def move_vehicles(st, dy, now):
             counters[C_RUNNING] -= 1
             totals[T_TRAVEL_TIME_FINISHED] += now - enter_time[v]
             continue
+        prev_drivable[v] = drivable[v]
+        link_enter[v] = step if d >= n_lanes else NOT_ON_LINK
         drivable[v] = d
         dis[v] = x
         route_pos_of[v] = rpos
@@ -885,14 +1184,10 @@ def move_vehicles(st, dy, now):
         n = ring_count[d]
         cap = ring_capacity[d]
         if n > 0:
+            # as in CityFlow, an arrival may overlap the drivable's tail (a merge); counted
             tail = ring[ring_offset[d] + wrap(ring_head[d] + n - 1, cap)]
-            limit = dis[tail] - params[tail, V_LENGTH]
-            if dis[v] > limit:
-                if limit < 0.0:
-                    counters[C_OVERLAPS] += 1
-                dis[v] = max(limit, 0.0)
-                speed_of[v] = min(speed_of[v], speed_of[tail])
-                counters[C_ARRIVAL_CLAMPS] += 1
+            if dis[v] > dis[tail] - params[tail, V_LENGTH]:
+                counters[C_MERGE_OVERLAPS] += 1
         if n >= cap:
             raise RuntimeError("c2t core: a drivable's vehicle queue overflowed")
         ring[ring_offset[d] + wrap(ring_head[d] + n, cap)] = v
@@ -935,9 +1230,10 @@ def simulate(st, dy, n_steps):
         now = step * dt
         emit_vehicles(st, dy, step, now)
         enter_vehicles(st, dy)
-        order_merges(st, dy)
+        notify_crosses(st, dy)
         decide_speeds(st, dy)
-        move_vehicles(st, dy, now)
+        move_vehicles(st, dy, step, now)
+        update_leaders(st, dy)
         tick_signals(st, dy)
         counters[C_STEP] = step + 1
     lane_stop_stats(st, dy, dy.lane_stopped, dy.lane_wait, dy.lane_front)

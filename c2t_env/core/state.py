@@ -13,8 +13,12 @@ Drivables: lanes and lane links share one index space ``d``. Lanes come first
 
 Each drivable holds its vehicles in a ring buffer, front (closest to the drivable's end) first:
 the ``k``-th vehicle of drivable ``d`` is
-``ring[ring_offset[d] + (ring_head[d] + k) % ring_capacity[d]]``. There is no overtaking and no
-lane change on a drivable, so a queue is all that is needed.
+``ring[ring_offset[d] + (ring_head[d] + k) % ring_capacity[d]]``. There is no overtaking on a
+drivable, so a queue is all that is needed.
+
+Crosses: the points where two lane links of one intersection meet (crossings, merges into one
+lane, diverges out of one lane), found at load by :func:`c2t_env.core.geometry.find_crosses`.
+Each has two sides, one per lane link; ``link_cross`` lists a link's crosses in CityFlow's order.
 """
 
 from __future__ import annotations
@@ -39,12 +43,12 @@ C_NEXT_EMIT = 4  # index of the next vehicle to emit in emission order
 C_STEP = 5  # steps simulated since reset
 C_HARSH = 6  # harsh-brake onsets (acceleration falls below the harsh threshold)
 C_RED_RUNS = 7  # vehicles that entered a junction on red
-C_CLAMPS = 8  # position corrections that kept two vehicles from overlapping (should stay ~0)
+C_FOLLOW_OVERLAPS = 8  # vehicle-steps ending in an overlap with the vehicle ahead (as CityFlow)
 C_VEHICLE_STEPS = 9  # sum over steps of running vehicles
 C_DILEMMA = 10  # vehicle-steps in which a vehicle could not stop for a red or yellow light
 C_TTC_SAMPLES = 11  # closing follower-leader pairs counted into the TTC histogram
-C_ARRIVAL_CLAMPS = 12  # arrivals on a drivable put back behind its tail (merge corrections)
-C_OVERLAPS = 13  # arrivals that could not be put fully behind the tail (overlap of < 1 length)
+C_MERGE_OVERLAPS = 12  # arrivals on a drivable that overlap its tail (merges, as CityFlow)
+C_YIELDS = 13  # vehicle-steps in which a vehicle gave way at a junction crossing
 N_COUNTERS = 16
 
 # Indices into Dynamic.totals (float64).
@@ -76,6 +80,7 @@ Static = namedtuple(
         "yield_steps_yellow",  # int: steps of yellow on a phase change
         "yield_steps_all_red",  # int: steps of all-red after the yellow
         "turn_speed",  # float64: speed cap on turning lane links (m/s)
+        "yield_distance",  # float64: a yielding vehicle stops this far before the crossing (m)
         "harsh_brake",  # float64: harsh-brake threshold (m/s^2, negative)
         "stop_speed",  # float64: a vehicle slower than this is stopped/waiting (m/s)
         "ttc_bin_width",  # float64: width of a TTC histogram bin (s)
@@ -91,14 +96,18 @@ Static = namedtuple(
         "lane_index",
         "lane_out_offsets",  # CSR: lane links starting on the lane (global lane link ids)
         "lane_out_links",
-        "lane_in_offsets",  # CSR: lane links ending on the lane
-        "lane_in_links",
         # lane links: int32/bool[n_lanelinks]
         "link_start_lane",
         "link_end_lane",
         "link_roadlink",
         "link_is_turn",
-        "link_priority",  # 0 straight, 1 left, 2 right: lower goes first at a merge tie
+        "link_priority",  # 0 straight, 1 left, 2 right: lower goes first at a crossing
+        "link_cross_offsets",  # CSR over lane links: their crossings, nearest the start first
+        "link_cross",  # int32: cross ids
+        "link_cross_slot",  # int8: side (0 or 1) of the lane link in that cross
+        # junction crossings of two lane links: [n_crosses, 2]
+        "cross_link",  # int32: the two lane links (CityFlow's laneLinks[0], laneLinks[1])
+        "cross_distance",  # float64: distance of the cross from each link's start (m)
         # road links: int32[n_roadlinks]
         "roadlink_signal",  # signal index of the road link's intersection, or -1 if uncontrolled
         # signals
@@ -120,6 +129,7 @@ Static = namedtuple(
         "veh_params",  # float64[n_vehicles, 9], columns network.VEHICLE_FIELDS
         "veh_approach",  # float64: junction-approach / leader-search distance (m), see kernels
         "veh_inv_max_speed",  # float64: 1 / maxSpeed
+        "veh_priority",  # int64: distinct random priority, the last tie-break at a crossing
     ],
 )
 
@@ -166,9 +176,16 @@ Dynamic = namedtuple(
         "ttc_hist",  # int64[n_bins + 1]: network TTC histogram (last bin: overflow)
         "signal_ttc_hist",  # int64[n_signals, n_bins + 1]: current interval, per signal
         "signal_interval",  # float64[n_signals, N_INTERVAL]
-        # merge order into each lane from its incoming lane links (rebuilt every step)
-        "veh_merge_prev",  # int32[n_vehicles]: vehicle ahead in the merge into the same end lane
-        "lane_merge_last",  # int32[n_lanes]: last vehicle of the merge into the lane, or -1
+        # leaders and junction state of the vehicles: [n_vehicles]
+        "veh_leader",  # int32: vehicle ahead (found at the end of the last step), or -1
+        "veh_gap",  # float64: bumper-to-bumper gap to it (m)
+        "veh_prev_drivable",  # int32: drivable before the current one, -1 after entry
+        "veh_link_enter_step",  # int64: step of entering the current lane link (else NOT_ON_LINK)
+        "veh_blocker",  # int32: vehicle it yielded to in the last step, or -1
+        "veh_next_blocker",  # int32: scratch, the one it yields to in this step
+        # junction crossings, rebuilt every step: [n_crosses, 2]
+        "cross_notify_veh",  # int32: per side, the vehicle nearest the cross, or -1
+        "cross_notify_dist",  # float64: its distance before the cross (negative: past it) (m)
         # per-lane read-outs refreshed at the end of every simulate() call: [n_lanes]
         "lane_stopped",  # int32: vehicles slower than stop_speed
         "lane_wait",  # float64: sum of their current waiting times (s)

@@ -18,6 +18,7 @@ from typing import Any, NoReturn
 import numpy as np
 
 from c2t_env.errors import ScenarioError
+from c2t_env.scenarios.jsonnum import rapidjson_float
 from c2t_env.scenarios.network import (
     GO_STRAIGHT,
     TURN_LEFT,
@@ -939,7 +940,8 @@ def _read_json(path: str | Path) -> tuple[object, str]:
         reason = exc.strerror or type(exc).__name__
         raise ScenarioError(file, FILE_LEVEL, f"a readable JSON file ({reason})") from exc
     try:
-        return json.loads(text), file
+        # numbers as CityFlow's rapidjson reads them, so both simulators see the same doubles
+        return json.loads(text, parse_float=rapidjson_float), file
     except json.JSONDecodeError as exc:
         raise ScenarioError(
             file, TOP_LEVEL, f"valid JSON ({exc.msg} at line {exc.lineno} column {exc.colno})"

@@ -23,6 +23,7 @@ so a name always means the same vehicles; ``get_scenario(name, seed=k)`` draws a
 
 from __future__ import annotations
 
+import copy
 import functools
 import os
 from dataclasses import dataclass, replace
@@ -33,6 +34,7 @@ import numpy as np
 
 from c2t_env.errors import ConfigError, DatasetNotFoundError
 from c2t_env.scenarios import datasets, synthetic
+from c2t_env.scenarios.jsonnum import as_cityflow_reads
 from c2t_env.scenarios.loader import load_scenario, parse_flows, parse_roadnet
 from c2t_env.scenarios.network import Network, Scenario
 
@@ -145,8 +147,9 @@ def _check_seed(seed: object) -> int:
 
 @functools.cache
 def _roadnet(base: str) -> dict[str, Any]:
-    # Shared by all callers: builtin_roadnet hands out copies.
-    return synthetic.grid_roadnet(**_GRIDS[base].grid_kwargs())
+    # Shared by all callers: builtin_roadnet hands out copies. Its numbers are those CityFlow
+    # reads from the written file, so a built-in and its files are the same scenario to the bit.
+    return as_cityflow_reads(synthetic.grid_roadnet(**_GRIDS[base].grid_kwargs()))
 
 
 @functools.cache
@@ -182,7 +185,7 @@ def builtin_roadnet(name: str) -> dict[str, Any]:
         ConfigError: If ``name`` is not a built-in.
     """
     _check_builtin(name)
-    return synthetic.grid_roadnet(**_GRIDS[_parts(name)[0]].grid_kwargs())
+    return copy.deepcopy(_roadnet(_parts(name)[0]))
 
 
 def builtin_demand(name: str, *, seed: int | None = None) -> list[dict[str, Any]]:
@@ -200,7 +203,9 @@ def builtin_demand(name: str, *, seed: int | None = None) -> list[dict[str, Any]
     """
     _check_builtin(name)
     seed = _SEED if seed is None else _check_seed(seed)
-    return synthetic.poisson_demand(_roadnet(_parts(name)[0]), **_demand_kwargs(name, seed))
+    return as_cityflow_reads(
+        synthetic.poisson_demand(_roadnet(_parts(name)[0]), **_demand_kwargs(name, seed))
+    )
 
 
 @functools.lru_cache(maxsize=32)
@@ -209,7 +214,7 @@ def _build(name: str, seed: int) -> Scenario:
     grid = _GRIDS[base]
     network = _network(base)
     demand = _demand_kwargs(name, seed)
-    flow_list = synthetic.poisson_demand(_roadnet(base), **demand)
+    flow_list = as_cityflow_reads(synthetic.poisson_demand(_roadnet(base), **demand))
     flows = parse_flows(flow_list, network, file=f"<built-in {name}, seed {seed}>")
     flows = replace(flows, source=f"synthetic poisson_demand({demand})")
     meta = {

@@ -3,14 +3,17 @@
 Two parts:
 
 * CityFlow's scalar rules, written straight from ``REFERENCE.md`` section 1 and CityFlow's
-  ``Vehicle::getNoCollisionSpeed``, ``getCarFollowSpeed``, ``getStopBeforeSpeed`` and
-  ``Flow::nextStep``, for the scalar tests of ``test_kernels.py``;
-* :class:`ReferenceSim`, a whole simulator with the same step semantics as
-  ``c2t_env.core.kernels.simulate`` (emission, entry, merge order, synchronous speed decision,
-  trapezoid movement with transfers and clamps, signals), written from the kernels' documented
-  semantics with Python lists per drivable and one object per vehicle. It builds its own router
-  (CityFlow's closest-lane rule), emission schedule and signal lights from the scenario; the only
-  thing it takes from the engine is the randomness the engine drew (each vehicle's first lane).
+  ``Vehicle::getNoCollisionSpeed``, ``getCarFollowSpeed``, ``getStopBeforeSpeed``,
+  ``getReachSteps``, ``canYield``, ``Cross::canPass`` and ``Flow::nextStep``, for the scalar tests
+  of ``test_kernels.py``;
+* :class:`ReferenceSim`, a whole simulator with the step of CityFlow's ``Engine::nextStep``
+  (emission, entry, cross notification, synchronous speed decision with the junction rules and
+  the yield at crossings, trapezoid movement with transfers, leaders, signals), written from
+  CityFlow's source with Python lists per drivable and one object per vehicle. It builds its own
+  router (CityFlow's closest-lane rule), emission schedule, signal lights and junction crossings
+  (``Intersection::initCrosses`` in plain Python) from the scenario; it takes from the engine
+  only the randomness the engine drew (each vehicle's first lane and crossing priority) and the
+  tie order of crosses at equal distances (libstdc++'s ``std::sort``, :mod:`c2t_env.crossings`).
 
 Nothing here is fast; it is meant for a few hundred vehicles and a few hundred steps.
 """
@@ -23,10 +26,12 @@ from dataclasses import dataclass, field
 
 import numpy as np
 
+from c2t_env.crossings import std_sort
 from c2t_env.scenarios.loader import parse_flows, parse_roadnet
 from c2t_env.scenarios.network import (
     GO_STRAIGHT,
     TURN_LEFT,
+    TURN_RIGHT,
     V_HEADWAY,
     V_LENGTH,
     V_MAX_NEG_ACC,
@@ -43,6 +48,10 @@ PENDING, WAITING, RUNNING, FINISHED = 0, 1, 2, 3
 RED, GREEN, YELLOW = 0, 1, 2
 MODE_GREEN, MODE_YELLOW, MODE_ALL_RED = 0, 1, 2
 EPS = 1e-8  # CityFlow's eps in getStopBeforeSpeed
+NOT_ON_LINK = 2147483647  # CityFlow's enterLaneLinkTime off lane links
+YIELD_DISTANCE = 5.0  # VehicleInfo::yieldDistance
+# RoadLinkType: go_straight 3 > turn_left 2 > turn_right 1 (the higher goes first at a crossing)
+CITYFLOW_TYPE = {GO_STRAIGHT: 3, TURN_LEFT: 2, TURN_RIGHT: 1}
 
 # An earlier kernel returned 0 from the stop-before rule for a standing vehicle before CityFlow's
 # "can I accelerate and still stop" check; the kernel now follows CityFlow. ``True`` replays the
@@ -93,6 +102,72 @@ def kernel_stop_before_speed(speed, usual_pos, usual_neg, max_neg, distance, dt)
     v = stop_before_speed(speed, usual_pos, usual_neg, distance, dt)
     # the kernel returns a finite value far below the floor where CityFlow gets -inf
     return -speed / dt - max_neg if v == -math.inf else v
+
+
+def distance_until_speed(speed, target, acc, dt):
+    """CityFlow's Vehicle::getDistanceUntilSpeed (its first stage divides acc by the interval)."""
+    if target <= speed:
+        return 0.0
+    stage1_steps = math.floor((target - speed) / acc / dt)
+    stage1_speed = speed + stage1_steps * acc / dt
+    stage1_dis = (speed + stage1_speed) * (stage1_steps * dt) / 2
+    return stage1_dis + ((stage1_speed + target) * dt / 2 if stage1_speed < target else 0.0)
+
+
+def reach_steps(speed, distance, target, acc, dt):
+    """CityFlow's Vehicle::getReachSteps."""
+    if distance <= 0:
+        return 0
+    if speed > target:
+        return math.ceil(distance / speed)
+    until = distance_until_speed(speed, target, acc, dt)
+    if until > distance:
+        return math.ceil((math.sqrt(speed * speed + 2 * acc * distance) - speed) / acc / dt)
+    return math.ceil((target - speed) / acc / dt) + math.ceil((distance - until) / target / dt)
+
+
+def can_yield(distance, speed, max_neg_acc, length):
+    """CityFlow's Vehicle::canYield."""
+    min_brake = 0.5 * speed * speed / max_neg_acc
+    return (distance > 0 and min_brake < distance - YIELD_DISTANCE) or (
+        distance < 0 and distance + length < 0
+    )
+
+
+def _sign(x):
+    """CityFlow's Point::sign."""
+    return int(x + 1e-8 > 0) - int(x < 1e-8)
+
+
+def _on_segment(x1, y1, x2, y2, px, py):
+    """CityFlow's onSegment(A, B, P)."""
+    cross = (x2 - x1) * (py - y1) - (y2 - y1) * (px - x1)
+    dot = (px - x1) * (px - x2) + (py - y1) * (py - y2)
+    return _sign(cross) == 0 and _sign(dot) <= 0
+
+
+def cityflow_crosses(points_a, points_b):
+    """CityFlow's Intersection::initCrosses for one pair of lane-link polylines: the distances
+    along each of the first crossing found, or None."""
+    dis_a = 0.0
+    for ia in range(len(points_a) - 1):
+        (a1x, a1y), (a2x, a2y) = points_a[ia], points_a[ia + 1]
+        dis_b = 0.0
+        for ib in range(len(points_b) - 1):
+            (b1x, b1y), (b2x, b2y) = points_b[ib], points_b[ib + 1]
+            ux, uy, vx, vy = a2x - a1x, a2y - a1y, b2x - b1x, b2y - b1y
+            if _sign(ux * vy - uy * vx) == 0:
+                continue  # CityFlow's `continue`: no distance added for this segment of b
+            k = ((b1x - a1x) * vy - (b1y - a1y) * vx) / (ux * vy - uy * vx)
+            px, py = a1x + ux * k, a1y + uy * k
+            if _on_segment(a1x, a1y, a2x, a2y, px, py) and _on_segment(b1x, b1y, b2x, b2y, px, py):
+                return (
+                    dis_a + math.sqrt((px - a1x) * (px - a1x) + (py - a1y) * (py - a1y)),
+                    dis_b + math.sqrt((px - b1x) * (px - b1x) + (py - b1y) * (py - b1y)),
+                )
+            dis_b += math.sqrt(vx * vx + vy * vy)
+        dis_a += math.sqrt(ux * ux + uy * uy)
+    return None
 
 
 def flow_emissions(interval, start_time, end_time, dt, n_steps):
@@ -164,7 +239,13 @@ class Vehicle:
     incoming_time: float = 0.0
     moved: bool = False
     harsh: bool = False
-    merge_prev: Vehicle | None = None
+    priority: int = 0  # the engine's random draw: the last tie-break at a crossing
+    leader: Vehicle | None = None  # found at the end of the last step, as CityFlow does
+    gap: float = 0.0
+    prev_drivable: int = -1
+    link_enter_step: int = NOT_ON_LINK
+    blocker: Vehicle | None = None
+    next_blocker: Vehicle | None = None
 
 
 @dataclass
@@ -202,6 +283,7 @@ class ReferenceSim:
         scenario: The scenario.
         first_lanes: The first lane of each vehicle in emission order (the engine's random draw,
             ``engine.static.veh_first_lane``).
+        priorities: Each vehicle's crossing priority (the engine's draw, ``veh_priority``).
         n_steps: Steps of demand to lay out.
         dt: Step length (s).
         yellow: Yellow time (s).
@@ -215,13 +297,14 @@ class ReferenceSim:
         self,
         scenario: Scenario,
         first_lanes,
+        priorities,
         n_steps: int,
         *,
         dt: float,
         yellow: float,
         all_red: float,
         green_phases: list[list[int]],
-        turn_speed: float = 8.333,
+        turn_speed: float = 8.3333,
         harsh_brake: float = -3.0,
         stop_speed: float = 0.1,
         ttc_bin_width: float = 0.05,
@@ -274,21 +357,16 @@ class ReferenceSim:
             self.incoming.append(False)
         link_type = [int(net.roadlink_type[rl]) for rl in self.link_roadlink]
         self.link_is_turn = [t != GO_STRAIGHT for t in link_type]
-        self.link_priority = [
-            0 if t == GO_STRAIGHT else 1 if t == TURN_LEFT else 2 for t in link_type
-        ]
+        self.link_type = [CITYFLOW_TYPE[t] for t in link_type]
         # lane links leaving each lane in the network's order (by end lane): the leader search
         # takes the first of equally near candidates, as the kernel does
         out_offsets, out_links = net.lane_out_offsets, net.lane_out_lanelinks
         self.links_from = [
             [int(k) for k in out_links[out_offsets[a] : out_offsets[a + 1]]] for a in range(n_lanes)
         ]
-        self.links_into = [[] for _ in range(n_lanes)]
-        for link in range(n_links):
-            self.links_into[self.link_end[link]].append(link)
         self.queue: list[list[Vehicle]] = [[] for _ in range(n_lanes + n_links)]
         self.buffer: list[deque[Vehicle]] = [deque() for _ in range(n_lanes)]
-        self.merge_last: list[Vehicle | None] = [None] * n_lanes
+        self._build_crosses()
         self._router: dict[tuple[tuple[int, ...], int, int], int] = {}
 
         # vehicles, in emission order
@@ -296,7 +374,8 @@ class ReferenceSim:
         schedule = emission_schedule(flows, dt, n_steps)
         assert len(schedule) == len(first_lanes)
         self.vehicles: list[Vehicle] = []
-        for i, ((step, f), lane) in enumerate(zip(schedule, first_lanes, strict=True)):
+        rows = zip(schedule, first_lanes, priorities, strict=True)
+        for i, ((step, f), lane, priority) in enumerate(rows):
             p = flows.vehicle[f]
             self.vehicles.append(
                 Vehicle(
@@ -313,6 +392,7 @@ class ReferenceSim:
                     min_gap=float(p[V_MIN_GAP]),
                     max_speed=float(p[V_MAX_SPEED]),
                     headway=float(p[V_HEADWAY]),
+                    priority=int(priority),
                 )
             )
         self.step_count = 0
@@ -325,12 +405,12 @@ class ReferenceSim:
                 "finished",
                 "harsh",
                 "red_runs",
-                "clamps",
+                "follow_overlaps",
                 "vehicle_steps",
                 "dilemma",
                 "ttc_samples",
-                "arrival_clamps",
-                "overlaps",
+                "merge_overlaps",
+                "yields",
             ),
             0,
         )
@@ -342,6 +422,39 @@ class ReferenceSim:
     @staticmethod
     def _zero() -> dict[str, float]:
         return dict.fromkeys(INTERVAL_KEYS, 0.0)
+
+    def _build_crosses(self) -> None:
+        """Intersection::initCrosses over every pair of lane links of each intersection, and each
+        link's crosses sorted by their distance from its start with std::sort."""
+        net = self.net
+        points = [
+            [tuple(p) for p in net.lanelink_points[a:b].tolist()]
+            for a, b in zip(
+                net.lanelink_point_offsets[:-1], net.lanelink_point_offsets[1:], strict=True
+            )
+        ]
+        by_inter: dict[int, list[int]] = {}
+        for link in range(net.n_lanelinks):
+            inter = int(net.roadlink_intersection[self.link_roadlink[link]])
+            by_inter.setdefault(inter, []).append(link)
+        self.cross_links: list[tuple[int, int]] = []
+        self.cross_dist: list[tuple[float, float]] = []
+        for links in by_inter.values():
+            for i, a in enumerate(links):
+                for b in links[i + 1 :]:
+                    found = cityflow_crosses(points[a], points[b])
+                    if found is not None:
+                        self.cross_links.append((a, b))
+                        self.cross_dist.append(found)
+        per_link: list[list[tuple[int, int]]] = [[] for _ in range(net.n_lanelinks)]
+        for c, (a, b) in enumerate(self.cross_links):
+            per_link[a].append((c, 0))
+            per_link[b].append((c, 1))
+        self.link_crosses = [
+            std_sort(entries, key=lambda e: self.cross_dist[e[0]][e[1]]) for entries in per_link
+        ]
+        # per cross and side: [vehicle, distance] of the last notification
+        self.notified: list[list[list]] = [[[None, 0.0], [None, 0.0]] for _ in self.cross_links]
 
     # ------------------------------------------------------------------ routing
     def next_link(self, route: tuple[int, ...], pos: int, lane: int) -> int:
@@ -450,9 +563,10 @@ class ReferenceSim:
         now = self.step_count * self.dt
         self._emit(now)
         self._enter()
-        self._order_merges()
+        self._notify_crosses()
         self._decide()
         self._move(now)
+        self._update_leaders()
         self._tick_signals()
         self.step_count += 1
 
@@ -478,64 +592,29 @@ class ReferenceSim:
             if q and q[-1].dis <= q[-1].length + v.min_gap:
                 continue
             self.buffer[lane].popleft()
+            tail = q[-1] if q else None
             q.append(v)
             v.state, v.drivable, v.route_pos = RUNNING, lane, 0
             v.next_link = self.next_link(v.route, 0, lane)
             v.dis = v.speed = v.acc = 0.0
+            v.prev_drivable, v.link_enter_step = -1, NOT_ON_LINK
+            v.blocker = v.next_blocker = None
+            # Engine::handleWaiting: vehicle->updateLeaderAndGap(tail)
+            if tail is not None:
+                v.leader, v.gap = tail, tail.dis - tail.length - v.dis
+            else:
+                v.leader, v.gap = self._path_leader(v, lane)
             self.counters["waiting"] -= 1
             self.counters["running"] += 1
-
-    def _order_merges(self) -> None:
-        """The vehicles about to merge into each lane, nearest the lane first (ties: straight,
-        left, right, then the lower lane link id): every vehicle on a lane link into the lane, and
-        for each such link the front vehicle of its start lane if it takes that link, the link is
-        not red and the vehicle is within its junction-approach distance."""
-        for v in self.vehicles:
-            v.merge_prev = None
-        for lane in range(self.n_lanes):
-            merging = []
-            for link in self.links_into[lane]:
-                d = self.n_lanes + link
-                for v in self.queue[d]:
-                    merging.append((self.length[d] - v.dis, self.link_priority[link], link, v))
-                start = self.link_start[link]
-                if self.queue[start] and self.light[self.link_roadlink[link]] != RED:
-                    f = self.queue[start][0]
-                    to_line = self.length[start] - f.dis
-                    if f.next_link == link and to_line <= self._approach_distance(f):
-                        merging.append(
-                            (to_line + self.length[d], self.link_priority[link], link, f)
-                        )
-            merging.sort(key=lambda item: item[:3])  # stable: same link keeps its queue order
-            prev = None
-            for *_, v in merging:
-                v.merge_prev = prev
-                prev = v
-            self.merge_last[lane] = prev
 
     def _approach_distance(self, v: Vehicle) -> float:
         return v.max_speed * v.max_speed / v.usual_neg_acc / 2 + v.max_speed * self.dt * 2
 
-    def _to_merge(self, u: Vehicle) -> float:
-        """Distance from ``u``'s front to the end of the lane link it is on or takes next."""
-        rem = self.length[u.drivable] - u.dis
-        if u.drivable < self.n_lanes:
-            rem += self.length[self.n_lanes + u.next_link]
-        return rem
-
-    def _find_leader(self, v: Vehicle, d: int, k: int) -> tuple[Vehicle | None, float]:
+    def _path_leader(self, v: Vehicle, d: int) -> tuple[Vehicle | None, float]:
+        """Vehicle::updateLeaderAndGap for a drivable's front vehicle: along its path, the last
+        vehicle of every lane link out of the same lane at a lane link, the last vehicle of a
+        lane, until the distance covered passes the approach distance."""
         n_lanes = self.n_lanes
-        if d >= n_lanes:
-            u = v.merge_prev
-            if u is not None:
-                return u, (self.length[d] - v.dis) - self._to_merge(u) - u.length
-        elif k > 0:
-            u = self.queue[d][k - 1]
-            return u, u.dis - u.length - v.dis
-        if k > 0:
-            return None, 0.0
-        # the front vehicle of a drivable searches along its path
-        horizon = self._approach_distance(v)
         cur, pos = d, v.route_pos
         dist = self.length[d] - v.dis
         for _ in range(64):
@@ -544,46 +623,145 @@ class ReferenceSim:
                 return None, 0.0
             if nxt >= n_lanes:
                 leader, gap = None, 0.0
-                # the last vehicle of every lane link leaving this lane (they overlap at the start)
                 for link in self.links_from[cur]:
                     q = self.queue[n_lanes + link]
                     if q:
                         g = dist + q[-1].dis - q[-1].length
                         if leader is None or g < gap:
                             leader, gap = q[-1], g
-                # the nearest vehicle ahead in the merge into the same end lane (from this
-                # vehicle's own place in it, if it is in it)
-                rem_me = dist + self.length[nxt]
-                u = v.merge_prev if cur == d else None
-                if u is None:
-                    u = self.merge_last[self.link_end[nxt - n_lanes]]
-                while u is not None:
-                    rem_u = self._to_merge(u)
-                    if u is not v and rem_u < rem_me:
-                        g = rem_me - rem_u - u.length
-                        if leader is None or g < gap:
-                            leader, gap = u, g
-                        break
-                    u = u.merge_prev
                 if leader is not None:
                     return leader, gap
             elif self.queue[nxt]:
                 u = self.queue[nxt][-1]
                 return u, dist + u.dis - u.length
             dist += self.length[nxt]
-            if dist > horizon:
+            if dist > self._approach_distance(v):
                 return None, 0.0
             cur, pos = nxt, npos
         return None, 0.0
+
+    def _update_leaders(self) -> None:
+        """Engine::updateLeaderAndGap over every drivable, and the blockers of this step kept
+        (Vehicle::update), less those that left the network (Engine::threadUpdateAction)."""
+        for d, q in enumerate(self.queue):
+            for k, v in enumerate(q):
+                b = v.next_blocker
+                v.blocker = b if b is None or b.state == RUNNING else None
+                if k > 0:
+                    u = q[k - 1]
+                    v.leader, v.gap = u, u.dis - u.length - v.dis
+                else:
+                    v.leader, v.gap = self._path_leader(v, d)
+
+    def _notify_crosses(self) -> None:
+        """Engine::threadNotifyCross."""
+        n_lanes = self.n_lanes
+        for side in self.notified:
+            side[0][0] = side[1][0] = None
+        for link, crosses in enumerate(self.link_crosses):
+            d = n_lanes + link
+            link_len = self.length[d]
+            r = len(crosses) - 1  # CityFlow's reverse iterator over the sorted crosses
+
+            end_q = self.queue[self.link_end[link]]
+            if end_q and end_q[-1].prev_drivable == d:
+                u = end_q[-1]
+                veh_distance = u.dis - u.length
+                while r >= 0:
+                    c, slot = crosses[r]
+                    cross_distance = link_len - self.cross_dist[c][slot]
+                    if cross_distance + veh_distance < 0.0:  # leaveDistance 0
+                        self.notified[c][slot] = [u, -(u.dis + cross_distance)]
+                        r -= 1
+                    else:
+                        break
+            for u in self.queue[d]:
+                while r >= 0:
+                    c, slot = crosses[r]
+                    cross_distance = self.cross_dist[c][slot]
+                    if u.dis > cross_distance:
+                        if u.dis - cross_distance - u.length <= 0.0:
+                            self.notified[c][slot] = [u, cross_distance - u.dis]
+                        else:
+                            break
+                    else:
+                        self.notified[c][slot] = [u, cross_distance - u.dis]
+                    r -= 1
+            start_q = self.queue[self.link_start[link]]
+            green = self.light[self.link_roadlink[link]] == GREEN
+            if start_q and start_q[0].next_link == link and green:
+                f = start_q[0]
+                to_start = self.length[self.link_start[link]] - f.dis
+                while r >= 0:
+                    c, slot = crosses[r]
+                    self.notified[c][slot] = [f, to_start + self.cross_dist[c][slot]]
+                    r -= 1
+
+    def _reach_steps_on_link(self, v: Vehicle, distance: float, link: int) -> int:
+        target = self.turn_speed if self.link_is_turn[link] else v.max_speed
+        return reach_steps(v.speed, distance, target, v.usual_pos_acc, self.dt)
+
+    def _can_pass(self, v: Vehicle, link: int, c: int, slot: int, to_start: float) -> bool:
+        """Cross::canPass."""
+        foe, d2 = self.notified[c][1 - slot]
+        foe_link = self.cross_links[c][1 - slot]
+        t1, t2 = self.link_type[link], self.link_type[foe_link]
+        d1 = self.cross_dist[c][slot] - to_start
+        if foe is None:
+            return True
+        if not can_yield(d1, v.speed, v.max_neg_acc, v.length):
+            return True
+        result = 0
+        if not can_yield(d2, foe.speed, foe.max_neg_acc, foe.length):
+            result = 1
+        if result == 0:
+            if t1 > t2:
+                result = -1
+            elif t1 < t2:
+                if d2 > 0:
+                    if self._reach_steps_on_link(foe, d2, foe_link) > self._reach_steps_on_link(
+                        v, d1, link
+                    ):
+                        result = -1
+                elif d2 + foe.length < 0:
+                    result = -1
+                if result == 0:
+                    result = 1
+            elif d2 > 0:
+                foe_steps = self._reach_steps_on_link(foe, d2, foe_link)
+                steps = self._reach_steps_on_link(v, d1, link)
+                if foe_steps > steps:
+                    result = -1
+                elif foe_steps < steps:
+                    result = 1
+                elif v.link_enter_step == foe.link_enter_step:
+                    if d1 == d2:
+                        result = -1 if v.priority > foe.priority else 1
+                    else:
+                        result = -1 if d1 < d2 else 1
+                else:
+                    result = -1 if v.link_enter_step < foe.link_enter_step else 1
+            else:
+                result = -1 if d2 + foe.length < 0 else 1
+        if result == 1:  # a deadlock, a cycle of blockers, lets it go
+            fast = slow = foe
+            while fast is not None and fast.blocker is not None:
+                slow = slow.blocker
+                fast = fast.blocker.blocker
+                if slow is fast:
+                    result = -1
+                    break
+        return result == -1
 
     def _decide(self) -> None:
         dt = self.dt
         for d, q in enumerate(self.queue):
             owner = self.owner[d]
-            for k, v in enumerate(q):
+            for v in q:
                 speed = v.speed
+                v.next_blocker = None
                 vn = min(v.max_speed, speed + v.max_pos_acc * dt, self.max_speed[d])
-                leader, gap = self._find_leader(v, d, k)
+                leader, gap = v.leader, v.gap
                 if leader is not None:
                     vn = min(
                         vn,
@@ -608,42 +786,71 @@ class ReferenceSim:
                         if owner >= 0:
                             ttc = self.signals[owner].ttc
                             ttc[b] = ttc.get(b, 0) + 1
-                if d < self.n_lanes:
-                    vn = self._junction_speed(v, d, vn)
+                vn = self._intersection_speed(v, d, vn)
                 v.next_speed = max(vn, speed - v.max_neg_acc * dt)
 
-    def _junction_speed(self, v: Vehicle, d: int, vn: float) -> float:
-        link = self.next_link(v.route, v.route_pos, d)
-        distance = self.length[d] - v.dis
-        if link < 0 or distance > self._approach_distance(v):
-            return vn
-        light = self.light[self.link_roadlink[link]]
-        blocked = light != GREEN
-        if not blocked:
-            end_queue = self.queue[self.link_end[link]]
-            if end_queue:
-                tail = end_queue[-1]
-                blocked = not (tail.dis > tail.length + v.length or tail.speed >= 2.0)
-        if blocked:
-            if v.speed * v.speed / (2.0 * v.max_neg_acc) > distance:
-                if light != GREEN:  # too close to stop: it goes on
-                    self.counters["dilemma"] += 1
-                    owner = self.owner[d]
-                    if owner >= 0:
-                        self.signals[owner].interval["dilemma"] += 1.0
-            else:
-                return min(
+    def _intersection_speed(self, v: Vehicle, d: int, vn: float) -> float:
+        """Vehicle::isIntersectionRelated and getIntersectionRelatedSpeed."""
+        if d >= self.n_lanes:
+            link, to_start = d - self.n_lanes, v.dis
+        else:
+            link = self.next_link(v.route, v.route_pos, d)
+            distance = self.length[d] - v.dis
+            if link < 0 or distance > self._approach_distance(v):
+                return vn
+            to_start = -distance
+            light = self.light[self.link_roadlink[link]]
+            blocked = light != GREEN
+            if not blocked:
+                end_queue = self.queue[self.link_end[link]]
+                if end_queue:
+                    tail = end_queue[-1]
+                    blocked = not (tail.dis > tail.length + v.length or tail.speed >= 2.0)
+            if blocked:
+                if v.speed * v.speed / (2.0 * v.max_neg_acc) > distance:
+                    if light != GREEN:  # too close to stop: it goes on
+                        self.counters["dilemma"] += 1
+                        owner = self.owner[d]
+                        if owner >= 0:
+                            self.signals[owner].interval["dilemma"] += 1.0
+                else:
+                    return min(
+                        vn,
+                        kernel_stop_before_speed(
+                            v.speed,
+                            v.usual_pos_acc,
+                            v.usual_neg_acc,
+                            v.max_neg_acc,
+                            distance,
+                            self.dt,
+                        ),
+                    )
+            if self.link_is_turn[link]:
+                vn = min(vn, self.turn_speed)
+        for c, slot in self.link_crosses[link]:
+            on_link = self.cross_dist[c][slot]
+            if on_link < to_start:
+                continue
+            if not self._can_pass(v, link, c, slot, to_start):
+                vn = min(
                     vn,
                     kernel_stop_before_speed(
-                        v.speed, v.usual_pos_acc, v.usual_neg_acc, v.max_neg_acc, distance, self.dt
+                        v.speed,
+                        v.usual_pos_acc,
+                        v.usual_neg_acc,
+                        v.max_neg_acc,
+                        on_link - to_start - YIELD_DISTANCE,
+                        self.dt,
                     ),
                 )
-        if self.link_is_turn[link]:
-            vn = min(vn, self.turn_speed)
+                v.next_blocker = self.notified[c][1 - slot][0]
+                self.counters["yields"] += 1
+                break
         return vn
 
     def _move(self, now: float) -> None:
         dt = self.dt
+        step = self.step_count
         leaving: list[Vehicle] = []
         speed_sum = speed_sq_sum = distance_sum = 0.0  # this step's, added to the totals after
         for d, q in enumerate(self.queue):
@@ -661,10 +868,7 @@ class ReferenceSim:
                     delta = (speed + vn) * dt / 2.0
                 new_dis = v.dis + delta
                 if leader is not None and new_dis > leader.dis - leader.length:
-                    new_dis = max(leader.dis - leader.length, v.dis)
-                    delta = new_dis - v.dis
-                    vn = min(vn, leader.speed)
-                    self.counters["clamps"] += 1
+                    self.counters["follow_overlaps"] += 1  # CityFlow lets it overlap
                 acc = (vn - speed) / dt
                 if acc < self.harsh_brake:
                     if not v.harsh:
@@ -734,6 +938,8 @@ class ReferenceSim:
                 self.counters["running"] -= 1
                 self.totals["travel_time"] += now - v.enter_time
                 continue
+            v.prev_drivable = v.drivable
+            v.link_enter_step = step if d >= self.n_lanes else NOT_ON_LINK
             v.drivable, v.dis, v.route_pos = d, x, pos
             if d < self.n_lanes:
                 v.next_link = self.next_link(v.route, pos, d)
@@ -742,15 +948,8 @@ class ReferenceSim:
         arrivals.sort(key=lambda u: (u.drivable, -u.dis))
         for v in arrivals:
             q = self.queue[v.drivable]
-            if q:
-                tail = q[-1]
-                limit = tail.dis - tail.length
-                if v.dis > limit:
-                    if limit < 0.0:
-                        self.counters["overlaps"] += 1
-                    v.dis = max(limit, 0.0)
-                    v.speed = min(v.speed, tail.speed)
-                    self.counters["arrival_clamps"] += 1
+            if q and v.dis > q[-1].dis - q[-1].length:
+                self.counters["merge_overlaps"] += 1  # CityFlow lets it overlap the tail
             q.append(v)
 
 
@@ -786,6 +985,7 @@ def twin_for(engine, n_steps: int | None = None) -> ReferenceSim:
     return ReferenceSim(
         engine.scenario,
         engine.static.veh_first_lane[: len(schedule)],
+        engine.static.veh_priority[: len(schedule)],
         n,
         dt=engine.dt,
         yellow=engine.timing.yellow,
@@ -813,6 +1013,11 @@ _VEHICLE_FIELDS = (  # twin attribute, engine field (compared for every vehicle 
     ("wait", "veh_wait"),
     ("wait_total", "veh_wait_total"),
     ("incoming_time", "veh_incoming_time"),
+    ("leader", "veh_leader"),
+    ("gap", "veh_gap"),
+    ("prev_drivable", "veh_prev_drivable"),
+    ("link_enter_step", "veh_link_enter_step"),
+    ("blocker", "veh_blocker"),
 )
 _COUNTERS = (  # twin counter, index into Dynamic.counters
     ("emitted", 0),
@@ -821,12 +1026,12 @@ _COUNTERS = (  # twin counter, index into Dynamic.counters
     ("finished", 3),
     ("harsh", 6),
     ("red_runs", 7),
-    ("clamps", 8),
+    ("follow_overlaps", 8),
     ("vehicle_steps", 9),
     ("dilemma", 10),
     ("ttc_samples", 11),
-    ("arrival_clamps", 12),
-    ("overlaps", 13),
+    ("merge_overlaps", 12),
+    ("yields", 13),
 )
 _TOTALS = (("travel_time", 0), ("speed_sum", 1), ("speed_sq_sum", 2), ("distance", 3))
 
@@ -834,7 +1039,10 @@ _TOTALS = (("travel_time", 0), ("speed_sum", 1), ("speed_sq_sum", 2), ("distance
 def _vehicle_value(v: Vehicle, attr: str) -> float:
     if attr == "flags":  # core.kernels.FLAG_MOVED | FLAG_HARSH
         return int(v.moved) | (int(v.harsh) << 1)
-    return getattr(v, attr)
+    value = getattr(v, attr)
+    if attr in ("leader", "blocker"):
+        return -1 if value is None else value.index
+    return value
 
 
 def differences(sim: ReferenceSim, engine, tol: float = 1e-9, limit: int = 10) -> list[str]:

@@ -18,9 +18,10 @@ from reference_sim import corridor_scenario, grid_scenario, ring_vehicles, scena
 
 from c2t_env.controllers import FixedTimeController, MaxPressureController, run_controller
 from c2t_env.core.state import (
-    C_CLAMPS,
     C_DILEMMA,
+    C_FOLLOW_OVERLAPS,
     C_RED_RUNS,
+    C_YIELDS,
     GREEN,
     I_RED_RUNS,
     MODE_ALL_RED,
@@ -410,8 +411,9 @@ def test_golden_trajectory(tiny):
 @pytest.mark.data
 def test_jinan_1_under_maxpressure_matches_cityflow(data_dir):
     # REFERENCE.md section 3's protocol: 30 s decisions, 3 s yellow (phase 0), no all-red.
-    # Measured here: ATT 338.4 s (CityFlow 346.9 s), 5659 finished of 6295, 0 red-light runs,
-    # 0 clamps, 0 arrival clamps and overlaps, 178 vehicle-steps unable to stop for yellow.
+    # Measured here: ATT 339.7 s, 5659 finished of 6295, as CityFlow driven by the same
+    # controller code (tests/oracle); REFERENCE.md's 346.9 s comes from its own MaxPressure
+    # script. 0 red-light runs and no vehicle ever overlapping another.
     engine = Engine(get_scenario("jinan_1"), timing=SignalTiming(30, 3, 0))
     run_controller(engine, MaxPressureController(), 3600)
     counts = engine.counts()
@@ -420,7 +422,8 @@ def test_jinan_1_under_maxpressure_matches_cityflow(data_dir):
     assert counts["finished"] == pytest.approx(5653, rel=0.05)
     c = engine.state.counters
     assert c[C_RED_RUNS] == 0
-    assert c[C_CLAMPS] <= 1e-5 * c[9]  # at most 1 in 100 000 vehicle-steps
+    assert c[C_FOLLOW_OVERLAPS] <= 1e-5 * c[9]  # at most 1 in 100 000 vehicle-steps
+    assert c[C_YIELDS] > 1000  # vehicles give way at the junctions' crossings
     assert engine.average_travel_time() == pytest.approx(346.9, rel=0.10)
     # every queue on the drivables is in order (ring buffer read by hand)
     for d in range(engine.n_drivables):

@@ -28,7 +28,14 @@ from reference_sim import (
 
 from c2t_env.controllers import make_controller, run_controller
 from c2t_env.core import kernels
-from c2t_env.core.state import FINISHED, PENDING, RUNNING, WAITING
+from c2t_env.core.state import (
+    C_FOLLOW_OVERLAPS,
+    C_MERGE_OVERLAPS,
+    FINISHED,
+    PENDING,
+    RUNNING,
+    WAITING,
+)
 from c2t_env.engine import Engine, SignalTiming
 from c2t_env.scenarios.loader import load_scenario
 from c2t_env.scenarios.network import V_LENGTH, V_MAX_SPEED
@@ -239,19 +246,21 @@ def test_twin_grid_2x2(dt, rate, timing):
     requests = {step: rng.integers(-1, engine.n_green_phases) for step in range(0, n_steps, every)}
     sim = _run_against_twin(engine, n_steps, requests)
     assert sim.counters["finished"] > 50
-    # the interesting paths were taken: merges led someone, vehicles queued at red lights
+    # the interesting paths were taken: vehicles queued at red lights and gave way at crossings
     assert sim.counters["ttc_samples"] > 100
     assert sum(v.stops for v in sim.vehicles) > 20
+    assert sim.counters["yields"] > 20
 
 
 def test_twin_oversaturated_short_blocks():
-    # 3000 veh/h per entry road on 120 m x 100 m blocks: full lanes, blocked junctions, clamps
+    # 3000 veh/h per entry road on 120 m x 100 m blocks: full lanes, blocked junctions, yields
     scenario = grid_scenario(2, 1, block_ew=120, block_ns=100, rate=3000, seed=4, duration=200)
     engine = Engine(scenario, timing=SignalTiming(20, 2, 1), horizon=200)
     rng = np.random.default_rng(4)
     requests = {step: rng.integers(-1, engine.n_green_phases) for step in range(0, 200, 15)}
     sim = _run_against_twin(engine, 200, requests)
     assert sim.counters["waiting"] > 100
+    assert sim.counters["yields"] > 20
 
 
 def test_twin_with_cityflows_stop_rule(monkeypatch):
@@ -289,7 +298,17 @@ def small_runs(draw):
     }
 
 
-def _check_invariants(engine: Engine, prev_state: np.ndarray, finish_time: np.ndarray) -> None:
+def _overlaps(engine: Engine) -> int:
+    c = engine.state.counters
+    return int(c[C_FOLLOW_OVERLAPS] + c[C_MERGE_OVERLAPS])
+
+
+def _check_invariants(
+    engine: Engine,
+    prev_state: np.ndarray,
+    finish_time: np.ndarray,
+    overlaps_before: int | None = None,
+) -> None:
     dy, stc = engine.state, engine.static
     counts = engine.counts()
     n_emitted = counts["emitted"]
@@ -311,11 +330,15 @@ def _check_invariants(engine: Engine, prev_state: np.ndarray, finish_time: np.nd
     assert np.all(dis >= 0.0) and np.all(dis <= stc.drv_length[drv] + 1e-9)
     assert np.all(speed >= 0.0)
     assert np.all(speed <= stc.veh_params[veh, V_MAX_SPEED] + 1e-9)
-    # consecutive vehicles on one drivable (front first): the follower is behind the leader's rear
+    # consecutive vehicles on one drivable (front first) may overlap, as in CityFlow (a merge
+    # whose yield came too late), but every overlap is one the kernel counted in this step
     same = drv[1:] == drv[:-1]
     lead, follow = veh[:-1][same], veh[1:][same]
     gap = dy.veh_dis[lead] - stc.veh_params[lead, V_LENGTH] - dy.veh_dis[follow]
-    assert gap.size == 0 or gap.min() >= -1e-9, f"overlap of {-gap.min():.3g} m"
+    counted = overlaps_before is None or (
+        np.count_nonzero(gap < -1e-9) <= _overlaps(engine) - overlaps_before
+    )
+    assert counted, f"uncounted overlap of {-gap.min():.3g} m"
 
 
 @settings(max_examples=18, deadline=None, suppress_health_check=[HealthCheck.too_slow])
@@ -339,8 +362,9 @@ def test_invariants_hold_at_every_step(run):
             else:
                 phases = controller.act(engine, np.ones(engine.n_signals, dtype=bool))
             engine.set_phases(phases)
+        overlaps_before = _overlaps(engine)
         engine.run_steps(1)
-        _check_invariants(engine, prev_state, finish_time)
+        _check_invariants(engine, prev_state, finish_time, overlaps_before)
         prev_state = engine.state.veh_state.copy()
         finish_time = engine.state.veh_finish_time.copy()
 

@@ -16,7 +16,7 @@ from hypothesis import strategies as st
 from reference_sim import grid_scenario, ring_vehicles
 
 from c2t_env.controllers import RandomController, run_controller
-from c2t_env.core.state import C_ARRIVAL_CLAMPS, FINISHED, RUNNING
+from c2t_env.core.state import C_MERGE_OVERLAPS, FINISHED, RUNNING
 from c2t_env.engine import TTC_BIN_WIDTH, TTC_BINS, Engine, SignalTiming
 from c2t_env.metrics import (
     RECORD_DTYPE,
@@ -138,7 +138,7 @@ def _followed_run(seconds: int = 300, seed: int = 2):
                     crossed += st_.drv_length[link]
             hand["distance"] += crossed + dy.veh_dis[v]
     hand["wait"], hand["incoming_time"] = wait, incoming_time
-    assert dy.counters[C_ARRIVAL_CLAMPS] == 0  # clamped arrivals would change speeds after moving
+    assert dy.counters[C_MERGE_OVERLAPS] == 0  # clamped arrivals would change speeds after moving
     return engine, hand
 
 

@@ -15,6 +15,7 @@ import pytest
 
 from c2t_env.errors import ConfigError
 from c2t_env.scenarios import synthetic
+from c2t_env.scenarios.jsonnum import as_cityflow_reads
 from c2t_env.scenarios.loader import load_scenario, parse_flows, parse_roadnet
 from c2t_env.scenarios.network import GO_STRAIGHT, TURN_LEFT, TURN_RIGHT, Network
 
@@ -527,8 +528,9 @@ def test_write_cityflow_round_trip(tmp_path) -> None:
     assert json.loads(roadnet_path.read_text()) == roadnet
     assert json.loads(flow_path.read_text()) == flows
     scenario = load_scenario(roadnet_path, flow_path)
-    network = parse_roadnet(roadnet)
-    parsed = parse_flows(flows, network)
+    # the files hold Python's shortest digits, read back as CityFlow's rapidjson reads them
+    network = parse_roadnet(as_cityflow_reads(roadnet))
+    parsed = parse_flows(as_cityflow_reads(flows), network)
     for field in dataclasses.fields(Network):
         if field.name != "source":
             a, b = getattr(scenario.network, field.name), getattr(network, field.name)
