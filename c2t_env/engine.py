@@ -488,6 +488,7 @@ class Engine:
             lane_front=np.full(net.n_lanes, -1, dtype=np.int32),
             move_vehicle=np.zeros(max(n_vehicles, 1), dtype=np.int32),
             move_key=np.zeros(max(n_vehicles, 1)),
+            front_scratch=np.zeros(max(self.n_drivables, 1), dtype=np.int32),
         )
 
     def _grow_dynamic(self, dy: Dynamic, n_vehicles: int) -> Dynamic:

@@ -151,16 +151,6 @@ def route_link(route_link_table, route_link_offsets, route_offsets, max_lanes, r
     return route_link_table[route_link_offsets[r] + pos * max_lanes + lane_idx]
 
 
-@_inline
-def merge_key_before(rem_a, prio_a, link_a, rem_b, prio_b, link_b):
-    """True if a vehicle ``rem_a`` metres before a merge goes before one ``rem_b`` metres before."""
-    if rem_a != rem_b:
-        return rem_a < rem_b
-    if prio_a != prio_b:
-        return prio_a < prio_b
-    return link_a < link_b
-
-
 # ----------------------------------------------------------------------------- signals
 @_jit
 def set_signal_lights(st, dy, s):
@@ -327,11 +317,7 @@ def enter_vehicles(st, dy):
     acc = dy.veh_acc
     counters = dy.counters
     n_lanes = st.n_lanes
-    length = st.drv_length
-    out_off = st.lane_out_offsets
-    out_links = st.lane_out_links
-    link_end = st.link_end_lane
-    approach = st.veh_approach
+    fronts = dy.front_scratch
     prev_drivable = dy.veh_prev_drivable
     link_enter = dy.veh_link_enter_step
     blocker = dy.veh_blocker
@@ -377,132 +363,22 @@ def enter_vehicles(st, dy):
         if n > 0:
             leader_of[v] = tail
             gap_of[v] = dis[tail] - params[tail, V_LENGTH]
-        else:
-            leader, gap = path_leader(
-                v,
-                lane,
-                0.0,
-                n_lanes,
-                max_lanes,
-                length,
-                ring,
-                ring_offset,
-                ring_capacity,
-                ring_head,
-                ring_count,
-                out_off,
-                out_links,
-                link_end,
-                lane_index,
-                route_link_table,
-                route_link_offsets,
-                route_offsets,
-                veh_route,
-                next_link,
-                route_pos,
-                dis,
-                params,
-                approach[v],
-            )
-            leader_of[v] = leader
-            gap_of[v] = gap
+        else:  # CityFlow looks ahead at once (handleWaiting), before the next lane's entry
+            fronts[0] = v
+            path_leaders(st, dy, fronts, 1)
         counters[C_WAITING] -= 1
         counters[C_RUNNING] += 1
 
 
-@_inline
-def path_leader(
-    v,
-    d,
-    dis_v,
-    n_lanes,
-    max_lanes,
-    length,
-    ring,
-    ring_offset,
-    ring_capacity,
-    ring_head,
-    ring_count,
-    out_off,
-    out_links,
-    link_end,
-    lane_index,
-    route_link_table,
-    route_link_offsets,
-    route_offsets,
-    veh_route,
-    next_link_of,
-    route_pos_of,
-    dis,
-    params,
-    horizon,
-):
-    """CityFlow's leader search for the front vehicle of a drivable (``updateLeaderAndGap``).
-
-    Walks the vehicle's path from drivable ``d`` (``dis_v`` metres into it): at a lane link the
-    last vehicle of *every* lane link out of the same start lane (they overlap at their start), at
-    a lane its last vehicle; stops at the first drivable that holds one, or once the distance
-    covered exceeds ``horizon``. Returns ``(leader, gap)``, leader -1 when none.
-    """
-    leader = -1
-    gap = 0.0
-    cur = d
-    rpos = route_pos_of[v]
-    dist = length[d] - dis_v
-    for _ in range(MAX_PATH_LOOKAHEAD):
-        if cur < n_lanes:
-            if cur == d:
-                nl = next_link_of[v]
-            else:
-                nl = route_link(
-                    route_link_table,
-                    route_link_offsets,
-                    route_offsets,
-                    max_lanes,
-                    veh_route[v],
-                    rpos,
-                    lane_index[cur],
-                )
-            if nl < 0:
-                break
-            nxt = n_lanes + nl
-            npos = rpos
-            start = cur
-            for j in range(out_off[start], out_off[start + 1]):
-                dj = n_lanes + out_links[j]
-                cj = ring_count[dj]
-                if cj > 0:
-                    u = ring[ring_offset[dj] + wrap(ring_head[dj] + cj - 1, ring_capacity[dj])]
-                    g = dist + dis[u] - params[u, V_LENGTH]
-                    if leader < 0 or g < gap:
-                        leader = u
-                        gap = g
-            if leader >= 0:
-                break
-        else:
-            nxt = link_end[cur - n_lanes]
-            npos = rpos + 1
-            cj = ring_count[nxt]
-            if cj > 0:
-                u = ring[ring_offset[nxt] + wrap(ring_head[nxt] + cj - 1, ring_capacity[nxt])]
-                leader = u
-                gap = dist + dis[u] - params[u, V_LENGTH]
-                break
-        dist += length[nxt]
-        if dist > horizon:
-            break
-        cur = nxt
-        rpos = npos
-    return leader, gap
-
-
 @_jit
-def update_leaders(st, dy):
-    """Every running vehicle's leader and gap, from the positions after this step's movement.
+def path_leaders(st, dy, vehicles, n):
+    """CityFlow's leader search for the front vehicles of drivables (``updateLeaderAndGap``).
 
-    As CityFlow's ``updateLeaderAndGap``: the vehicle ahead on the same drivable, or for a
-    drivable's front vehicle the first one found along its path (:func:`path_leader`). Also
-    commits the blockers decided this step (a blocker that left the network is dropped).
+    For ``vehicles[:n]``, each the front vehicle of its drivable, walks the path ahead: at a lane
+    link the last vehicle of *every* lane link out of the same start lane (they overlap at their
+    start), at a lane its last vehicle; stops at the first drivable that holds one, or once the
+    distance covered exceeds the vehicle's approach distance. Writes ``veh_leader`` (-1: none)
+    and ``veh_gap``.
     """
     n_lanes = st.n_lanes
     max_lanes = st.max_lanes
@@ -523,15 +399,94 @@ def update_leaders(st, dy):
     params = st.veh_params
     approach = st.veh_approach
     dis = dy.veh_dis
+    drivable = dy.veh_drivable
     next_link_of = dy.veh_next_link
     route_pos_of = dy.veh_route_pos
+    leader_of = dy.veh_leader
+    gap_of = dy.veh_gap
+    for i in range(n):
+        v = vehicles[i]
+        d = drivable[v]
+        horizon = approach[v]
+        leader = -1
+        gap = 0.0
+        cur = d
+        rpos = route_pos_of[v]
+        dist = length[d] - dis[v]
+        for _ in range(MAX_PATH_LOOKAHEAD):
+            if cur < n_lanes:
+                if cur == d:
+                    nl = next_link_of[v]
+                else:
+                    nl = route_link(
+                        route_link_table,
+                        route_link_offsets,
+                        route_offsets,
+                        max_lanes,
+                        veh_route[v],
+                        rpos,
+                        lane_index[cur],
+                    )
+                if nl < 0:
+                    break
+                nxt = n_lanes + nl
+                npos = rpos
+                for j in range(out_off[cur], out_off[cur + 1]):
+                    dj = n_lanes + out_links[j]
+                    cj = ring_count[dj]
+                    if cj > 0:
+                        u = ring[ring_offset[dj] + wrap(ring_head[dj] + cj - 1, ring_capacity[dj])]
+                        g = dist + dis[u] - params[u, V_LENGTH]
+                        if leader < 0 or g < gap:
+                            leader = u
+                            gap = g
+                if leader >= 0:
+                    break
+            else:
+                nxt = link_end[cur - n_lanes]
+                npos = rpos + 1
+                cj = ring_count[nxt]
+                if cj > 0:
+                    u = ring[ring_offset[nxt] + wrap(ring_head[nxt] + cj - 1, ring_capacity[nxt])]
+                    leader = u
+                    gap = dist + dis[u] - params[u, V_LENGTH]
+                    break
+            dist += length[nxt]
+            if dist > horizon:
+                break
+            cur = nxt
+            rpos = npos
+        leader_of[v] = leader
+        gap_of[v] = gap
+
+
+@_jit
+def update_leaders(st, dy):
+    """Every running vehicle's leader and gap, from the positions after this step's movement.
+
+    As CityFlow's ``updateLeaderAndGap``: the vehicle ahead on the same drivable, or for a
+    drivable's front vehicle the first one found along its path (:func:`path_leaders`). Also
+    commits the blockers decided this step (a blocker that left the network is dropped).
+    """
+    length = st.drv_length
+    ring = dy.ring
+    ring_offset = st.ring_offset
+    ring_capacity = st.ring_capacity
+    ring_head = dy.ring_head
+    ring_count = dy.ring_count
+    params = st.veh_params
+    dis = dy.veh_dis
     leader_of = dy.veh_leader
     gap_of = dy.veh_gap
     state = dy.veh_state
     blocker = dy.veh_blocker
     next_blocker = dy.veh_next_blocker
+    fronts = dy.front_scratch
+    n_fronts = 0
     for d in range(length.shape[0]):
         n = ring_count[d]
+        if n == 0:
+            continue
         base = ring_offset[d]
         cap = ring_capacity[d]
         head = ring_head[d]
@@ -544,41 +499,10 @@ def update_leaders(st, dy):
                 leader_of[v] = prev
                 gap_of[v] = dis[prev] - params[prev, V_LENGTH] - dis[v]
             else:
-                leader, gap = path_leader(
-                    v,
-                    d,
-                    dis[v],
-                    n_lanes,
-                    max_lanes,
-                    length,
-                    ring,
-                    ring_offset,
-                    ring_capacity,
-                    ring_head,
-                    ring_count,
-                    out_off,
-                    out_links,
-                    link_end,
-                    lane_index,
-                    route_link_table,
-                    route_link_offsets,
-                    route_offsets,
-                    veh_route,
-                    next_link_of,
-                    route_pos_of,
-                    dis,
-                    params,
-                    approach[v],
-                )
-                leader_of[v] = leader
-                gap_of[v] = gap
+                fronts[n_fronts] = v
+                n_fronts += 1
             prev = v
-
-
-@_inline
-def notify(notify_veh, notify_dist, c, slot, v, distance):
-    notify_veh[c, slot] = v
-    notify_dist[c, slot] = distance
+    path_leaders(st, dy, fronts, n_fronts)
 
 
 @_jit
@@ -633,7 +557,8 @@ def notify_crosses(st, dy):
                     slot = link_slot[r]
                     to_end = link_len - cross_dist[c, slot]
                     if to_end + tail < 0.0:
-                        notify(notify_veh, notify_dist, c, slot, u, -(dis[u] + to_end))
+                        notify_veh[c, slot] = u
+                        notify_dist[c, slot] = -(dis[u] + to_end)
                         r -= 1
                     else:
                         break
@@ -650,7 +575,8 @@ def notify_crosses(st, dy):
                 cd = cross_dist[c, slot]
                 if at > cd and at - cd - params[u, V_LENGTH] > 0.0:
                     break  # this vehicle has cleared the cross: the next one may not have
-                notify(notify_veh, notify_dist, c, slot, u, cd - at)
+                notify_veh[c, slot] = u
+                notify_dist[c, slot] = cd - at
                 r -= 1
         # the front vehicle of the start lane, when it will take this link on green
         s = link_start[link]
@@ -661,7 +587,8 @@ def notify_crosses(st, dy):
                 while r >= lo:
                     c = link_cross[r]
                     slot = link_slot[r]
-                    notify(notify_veh, notify_dist, c, slot, f, to_start + cross_dist[c, slot])
+                    notify_veh[c, slot] = f
+                    notify_dist[c, slot] = to_start + cross_dist[c, slot]
                     r -= 1
 
 
@@ -703,82 +630,57 @@ def can_yield(distance, speed, max_neg, length, yield_distance):
 
 @_inline
 def must_yield(
-    v,
-    link,
     d1,
-    foe,
-    foe_link,
-    d2,
-    speed_of,
-    params,
+    speed,
+    max_neg,
+    length,
+    usual_pos,
+    target,
     prio,
-    link_turn,
-    turn_speed,
-    link_enter,
+    enter_step,
     priority,
-    blocker,
+    d2,
+    foe_speed,
+    foe_max_neg,
+    foe_length,
+    foe_usual_pos,
+    foe_target,
+    foe_prio,
+    foe_enter_step,
+    foe_priority,
     dt,
     yield_distance,
 ):
-    """True where vehicle ``v`` (``d1`` m before a cross on ``link``) must give way to ``foe``
-    (notified ``d2`` m before it on ``foe_link``): CityFlow's ``Cross::canPass``, negated.
+    """True where a vehicle ``d1`` m before a cross must give way to the foe notified ``d2`` m
+    before it (negative: past it): CityFlow's ``Cross::canPass``, negated, before its deadlock
+    check (done by the caller, which holds the blockers).
 
-    The one that cannot stop any more goes; otherwise the higher link type (straight, then left,
-    then right) goes, unless the lower one would arrive first; between equal types the earlier
-    arrival (in steps), then the earlier entry into the junction, then the nearer, then the
-    higher random priority. A wait that would close a cycle of blockers is a deadlock: it goes.
+    The one that cannot stop any more goes; otherwise the higher link type (``prio`` 0 straight,
+    1 left, 2 right: lower goes first) goes, unless the lower one would arrive first; between
+    equal types the earlier arrival in steps, then the earlier entry into the junction, then the
+    nearer one, then the higher random priority. ``target`` is the speed each reaches the cross
+    at (the turn speed on a turning link, else its maximum speed), ``enter_step`` the step it
+    entered its lane link (``NOT_ON_LINK`` while on a lane).
     """
-    sv = speed_of[v]
-    if not can_yield(d1, sv, params[v, V_MAX_NEG_ACC], params[v, V_LENGTH], yield_distance):
+    if not can_yield(d1, speed, max_neg, length, yield_distance):
         return False
-    sf = speed_of[foe]
-    foe_len = params[foe, V_LENGTH]
-    result = 0
-    if not can_yield(d2, sf, params[foe, V_MAX_NEG_ACC], foe_len, yield_distance):
-        result = 1
-    else:
-        p1 = prio[link]
-        p2 = prio[foe_link]
-        if p1 < p2:
-            result = -1
-        elif d2 > 0.0:
-            foe_steps = reach_steps(
-                sf,
-                d2,
-                turn_speed if link_turn[foe_link] else params[foe, V_MAX_SPEED],
-                params[foe, V_USUAL_POS_ACC],
-                dt,
-            )
-            my_steps = reach_steps(
-                sv,
-                d1,
-                turn_speed if link_turn[link] else params[v, V_MAX_SPEED],
-                params[v, V_USUAL_POS_ACC],
-                dt,
-            )
-            if foe_steps > my_steps:
-                result = -1
-            elif p1 > p2 or foe_steps < my_steps:
-                result = 1
-            elif link_enter[v] != link_enter[foe]:
-                result = -1 if link_enter[v] < link_enter[foe] else 1
-            elif d1 != d2:
-                result = -1 if d1 < d2 else 1
-            else:
-                result = -1 if priority[v] > priority[foe] else 1
-        else:
-            result = -1 if d2 + foe_len < 0.0 else 1
-    if result == -1:
+    if not can_yield(d2, foe_speed, foe_max_neg, foe_length, yield_distance):
+        return True
+    if prio < foe_prio:
         return False
-    # the foe's chain of blockers: a cycle means everybody waits for everybody
-    fast = foe
-    slow = foe
-    while fast >= 0 and blocker[fast] >= 0:
-        slow = blocker[slow]
-        fast = blocker[blocker[fast]]
-        if slow == fast:
-            return False
-    return True
+    if d2 <= 0.0:
+        return not d2 + foe_length < 0.0
+    foe_steps = reach_steps(foe_speed, d2, foe_target, foe_usual_pos, dt)
+    my_steps = reach_steps(speed, d1, target, usual_pos, dt)
+    if foe_steps > my_steps:
+        return False
+    if prio > foe_prio or foe_steps < my_steps:
+        return True
+    if enter_step != foe_enter_step:
+        return not enter_step < foe_enter_step
+    if d1 != d2:
+        return not d1 < d2
+    return not priority > foe_priority
 
 
 @_jit
@@ -919,6 +821,7 @@ def decide_speeds(st, dy):
                         continue
                 if link_turn[link]:
                     vn = min(vn, turn_speed)
+            target = turn_speed if link_turn[link] else vmax
             for j in range(cross_off[link], cross_off[link + 1]):
                 c = link_cross[j]
                 slot = link_slot[j]
@@ -928,39 +831,57 @@ def decide_speeds(st, dy):
                 foe = notify_veh[c, 1 - slot]
                 if foe < 0:
                     continue
+                foe_link = cross_link[c, 1 - slot]
                 d1 = on_link - to_link_start
-                if must_yield(
-                    v,
-                    link,
+                if not must_yield(
                     d1,
-                    foe,
-                    cross_link[c, 1 - slot],
+                    speed,
+                    params[v, V_MAX_NEG_ACC],
+                    params[v, V_LENGTH],
+                    params[v, V_USUAL_POS_ACC],
+                    target,
+                    prio[link],
+                    link_enter[v],
+                    priority[v],
                     notify_dist[c, 1 - slot],
-                    speed_of,
-                    params,
-                    prio,
-                    link_turn,
-                    turn_speed,
-                    link_enter,
-                    priority,
-                    blocker,
+                    speed_of[foe],
+                    params[foe, V_MAX_NEG_ACC],
+                    params[foe, V_LENGTH],
+                    params[foe, V_USUAL_POS_ACC],
+                    turn_speed if link_turn[foe_link] else params[foe, V_MAX_SPEED],
+                    prio[foe_link],
+                    link_enter[foe],
+                    priority[foe],
                     dt,
                     yield_distance,
                 ):
-                    vn = min(
-                        vn,
-                        stop_before_speed(
-                            speed,
-                            params[v, V_USUAL_POS_ACC],
-                            params[v, V_USUAL_NEG_ACC],
-                            params[v, V_MAX_NEG_ACC],
-                            d1 - yield_distance,
-                            dt,
-                        ),
-                    )
-                    next_blocker[v] = foe
-                    counters[C_YIELDS] += 1
-                    break
+                    continue
+                # a wait that would close a cycle of blockers is a deadlock: it goes instead
+                fast = foe
+                slow = foe
+                deadlock = False
+                while fast >= 0 and blocker[fast] >= 0:
+                    slow = blocker[slow]
+                    fast = blocker[blocker[fast]]
+                    if slow == fast:
+                        deadlock = True
+                        break
+                if deadlock:
+                    continue
+                vn = min(
+                    vn,
+                    stop_before_speed(
+                        speed,
+                        params[v, V_USUAL_POS_ACC],
+                        params[v, V_USUAL_NEG_ACC],
+                        params[v, V_MAX_NEG_ACC],
+                        d1 - yield_distance,
+                        dt,
+                    ),
+                )
+                next_blocker[v] = foe
+                counters[C_YIELDS] += 1
+                break
 
             next_speed[v] = max(vn, speed - params[v, V_MAX_NEG_ACC] * dt)
 

@@ -193,5 +193,6 @@ Dynamic = namedtuple(
         # scratch for moves between drivables: [n_vehicles]
         "move_vehicle",
         "move_key",
+        "front_scratch",  # int32[n_drivables]: scratch for the front vehicles' leader search
     ],
 )
