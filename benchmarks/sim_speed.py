@@ -1,14 +1,22 @@
-"""Simulation speed of C2T's engine against CityFlow: wall time per simulated hour.
+"""Simulation speed of C2T's engine against CityFlow's, measured in the same process.
 
 For each scenario: load it, build the Engine, time the first 1-step run of this process
 (``compile_s``: numba compiles the kernels, or loads them from its disk cache, on that call), then
 run 3600 simulated seconds of FixedTime and of MaxPressure ``--repeats`` times, each on a fresh
-``engine.reset()``, and report the best and median wall time, vehicle-steps per second (a
+``engine.reset()``, and report the best and median wall and CPU time, vehicle-steps per second (a
 vehicle-step is one running vehicle advanced by one simulated step), ATT and finished counts.
-CityFlow's figures measured on this machine kind (``REFERENCE.md`` section 3) give the speed-up.
+
+CityFlow (the oracle build, ``c2t_env.oracle``; skipped with a note where it is not installed)
+runs the same scenario under the same controller code, its runs interleaved with C2T's (C2T,
+CityFlow, C2T, ...) so that a busy machine slows both alike. Its engine is stepped by the same
+decision loop (``ControllerLoop`` over ``CityFlowEngine``: one ``next_step`` per second, the
+phase requests, and for MaxPressure its lane counts), which is how a user drives it from Python.
+The speed-up is CityFlow's time over C2T's, best against best and median against median, for
+wall time and for CPU time (CPU time of this process, CityFlow's worker thread included).
 
 The signal timing is CityFlow's benchmark protocol of REFERENCE.md section 3 (30 s green, 3 s
-yellow, no all-red) unless ``--timing paper`` asks for the paper's 30/3/2.
+yellow through phase 0, no all-red) unless ``--timing paper`` asks for the paper's 30/3/2 (then
+CityFlow, which has no all-red, is not run).
 
 A cold compile (an empty numba cache, in a subprocess) and a warm start (the project's disk cache,
 in a subprocess) are measured once, on grid_3x4, unless ``--quick``.
@@ -17,7 +25,7 @@ Writes ``benchmarks/results/sim_speed.json`` and appends a dated block to
 ``benchmarks/RESULTS.md`` (not with ``--quick`` or ``--no-save``).
 
 Usage:
-    python benchmarks/sim_speed.py                      # the full run (about 2 minutes here)
+    python benchmarks/sim_speed.py                      # the full run (about 4 minutes here)
     python benchmarks/sim_speed.py --quick              # 2 repeats, grid_3x4 and jinan_1, no save
     python benchmarks/sim_speed.py --scenarios jinan_1,hangzhou_1 --repeats 8
 """
@@ -43,52 +51,6 @@ RESULTS_MD = REPO / "benchmarks" / "RESULTS.md"
 DEFAULT_SCENARIOS = ("grid_3x4", "jinan_1", "hangzhou_2", "newyork_16x3", "grid_28x7")
 CONTROLLERS = ("fixedtime", "maxpressure")
 SIM_SECONDS = 3600.0
-
-#: CityFlow on this machine kind (REFERENCE.md section 3: thread_num 1, 3600 steps of 1 s, 30 s
-#: green with a 3 s yellow between): engine wall s min / median of 8, vehicle-steps per s,
-#: ATT (s), finished, entered.
-CITYFLOW: dict[tuple[str, str], dict[str, float]] = {
-    ("jinan_1", "fixedtime"): {
-        "wall_min_s": 1.02,
-        "wall_median_s": 1.11,
-        "vehicle_steps_per_s": 2.5e6,
-        "att": 473.4,
-        "finished": 5103,
-        "entered": 6112,
-    },
-    ("jinan_1", "maxpressure"): {
-        "wall_min_s": 0.90,
-        "wall_median_s": 0.96,
-        "vehicle_steps_per_s": 2.3e6,
-        "att": 346.9,
-        "finished": 5653,
-        "entered": 6295,
-    },
-    ("hangzhou_1", "fixedtime"): {
-        "wall_min_s": 0.72,
-        "wall_median_s": 0.80,
-        "vehicle_steps_per_s": 1.9e6,
-        "att": 552.8,
-        "finished": 2465,
-        "entered": 2925,
-    },
-    ("hangzhou_1", "maxpressure"): {
-        "wall_min_s": 0.75,
-        "wall_median_s": 0.80,
-        "vehicle_steps_per_s": 1.5e6,
-        "att": 394.4,
-        "finished": 2664,
-        "entered": 2983,
-    },
-    ("hangzhou_2", "fixedtime"): {
-        "wall_min_s": 1.06,
-        "wall_median_s": 1.16,
-        "vehicle_steps_per_s": 2.0e6,
-        "att": 552.2,
-        "finished": 3868,
-        "entered": 5298,
-    },
-}
 
 # Run in a fresh interpreter: the time to compile (or load from the disk cache) every kernel a
 # controller run with metrics needs, on grid_3x4.
@@ -177,11 +139,37 @@ def compile_probe(cold: bool) -> dict[str, float] | None:
     return json.loads(done.stdout.strip().splitlines()[-1])
 
 
-def bench_scenario(name: str, repeats: int, seconds: float, timing) -> dict[str, object]:
-    """Load, build, compile and time ``name`` with each controller."""
-    from c2t_env.controllers import make_controller, run_controller
+def _timed(engine, controller_name: str, seconds: float) -> tuple[float, float]:
+    """Wall and CPU seconds of one controller run from a fresh reset."""
+    from c2t_env.controllers import ControllerLoop, make_controller
+
+    engine.reset()
+    loop = ControllerLoop(engine, make_controller(controller_name))
+    start, cpu_start = time.perf_counter(), time.process_time()
+    loop.advance(seconds)
+    return time.perf_counter() - start, time.process_time() - cpu_start
+
+
+def _summary(walls: list[float], cpus: list[float]) -> dict[str, object]:
+    return {
+        "wall_s": walls,
+        "wall_min_s": min(walls),
+        "wall_median_s": statistics.median(walls),
+        # CPU time of this process: what the wall time would be on an idle machine, nearly
+        # (other work on a 2-core machine stretches wall time, not CPU time)
+        "cpu_s": cpus,
+        "cpu_min_s": min(cpus),
+        "cpu_median_s": statistics.median(cpus),
+    }
+
+
+def bench_scenario(
+    name: str, repeats: int, seconds: float, timing, with_cityflow: bool
+) -> dict[str, object]:
+    """Load, build, compile and time ``name`` with each controller, and CityFlow beside it."""
     from c2t_env.engine import Engine
     from c2t_env.metrics import network_metrics
+    from c2t_env.oracle import CityFlowEngine
     from c2t_env.scenarios import get_scenario
 
     start = time.perf_counter()
@@ -193,6 +181,7 @@ def bench_scenario(name: str, repeats: int, seconds: float, timing) -> dict[str,
     start = time.perf_counter()
     engine.run_steps(1)
     compile_s = time.perf_counter() - start
+    cityflow = CityFlowEngine(engine) if with_cityflow else None
 
     out: dict[str, object] = {
         "signals": engine.n_signals,
@@ -204,16 +193,16 @@ def bench_scenario(name: str, repeats: int, seconds: float, timing) -> dict[str,
         "controllers": {},
     }
     for controller_name in CONTROLLERS:
-        walls: list[float] = []
-        cpus: list[float] = []
+        ours: tuple[list[float], list[float]] = ([], [])
+        theirs: tuple[list[float], list[float]] = ([], [])
         outcomes: list[tuple] = []
         for _ in range(repeats):
-            engine.reset()
-            controller = make_controller(controller_name)
-            start, cpu_start = time.perf_counter(), time.process_time()
-            run_controller(engine, controller, seconds)
-            walls.append(time.perf_counter() - start)
-            cpus.append(time.process_time() - cpu_start)
+            for times, eng in ((ours, engine), (theirs, cityflow)):
+                if eng is None:
+                    continue
+                wall, cpu = _timed(eng, controller_name, seconds)
+                times[0].append(wall)
+                times[1].append(cpu)
             metrics = network_metrics(engine)
             outcomes.append(
                 (
@@ -225,84 +214,107 @@ def bench_scenario(name: str, repeats: int, seconds: float, timing) -> dict[str,
                 )
             )
         att, finished, entered, emitted, vehicle_steps = outcomes[0]
-        best, median = min(walls), statistics.median(walls)
         figures: dict[str, object] = {
-            "wall_s": walls,
-            "wall_min_s": best,
-            "wall_median_s": median,
-            # CPU time of this process: what the wall time would be on an idle machine, nearly
-            # (other work on a 2-core machine stretches wall time, not CPU time)
-            "cpu_s": cpus,
-            "cpu_min_s": min(cpus),
-            "cpu_median_s": statistics.median(cpus),
+            **_summary(*ours),
             "vehicle_steps": vehicle_steps,
-            "vehicle_steps_per_s_best": vehicle_steps / best,
-            "vehicle_steps_per_s_median": vehicle_steps / median,
             "att": att,
             "finished": finished,
             "entered": entered,
             "emitted": emitted,
             "deterministic": all(o == outcomes[0] for o in outcomes),
         }
-        reference = CITYFLOW.get((name, controller_name))
-        if reference is not None:
+        figures["vehicle_steps_per_s_best"] = vehicle_steps / figures["wall_min_s"]
+        figures["vehicle_steps_per_s_median"] = vehicle_steps / figures["wall_median_s"]
+        if cityflow is not None:
+            counts = cityflow.counts()
+            reference = {
+                **_summary(*theirs),
+                "att": cityflow.average_travel_time(),
+                "finished": counts["finished"],
+                "entered": counts["emitted"] - counts["waiting"],
+            }
             figures["cityflow"] = reference
-            figures["speedup_min"] = reference["wall_min_s"] / best
-            figures["speedup_median"] = reference["wall_median_s"] / median
-            figures["speedup_cpu_min"] = reference["wall_min_s"] / min(cpus)
+            for kind in ("wall_min_s", "wall_median_s", "cpu_min_s", "cpu_median_s"):
+                figures[f"speedup_{kind[:-2]}"] = reference[kind] / figures[kind]
         out["controllers"][controller_name] = figures
     return out
 
 
 def _speedup_text(figures: dict) -> str:
-    if "speedup_min" not in figures:
+    if "cityflow" not in figures:
         return "-"
     return (
-        f"{figures['speedup_min']:.1f}× / {figures['speedup_median']:.1f}× "
-        f"(CPU {figures['speedup_cpu_min']:.1f}×)"
+        f"{figures['speedup_wall_min']:.1f}× / {figures['speedup_wall_median']:.1f}×; "
+        f"CPU {figures['speedup_cpu_min']:.1f}× / {figures['speedup_cpu_median']:.1f}×"
     )
+
+
+def _cityflow_text(figures: dict) -> str:
+    cf = figures.get("cityflow")
+    if not cf:
+        return "-", "-", "-"
+    return (
+        f"{cf['wall_min_s']:.2f} / {cf['wall_median_s']:.2f}",
+        f"{cf['cpu_min_s']:.2f} / {cf['cpu_median_s']:.2f}",
+        f"{cf['att']:.1f}",
+    )
+
+
+_COLUMNS = (
+    "scenario",
+    "signals",
+    "controller",
+    "build s",
+    "compile s",
+    "wall s",
+    "CPU s",
+    "M veh-steps/s",
+    "ATT s",
+    "finished / entered",
+    "CityFlow wall s",
+    "CityFlow CPU s",
+    "CityFlow ATT s",
+    "speed-up (wall; CPU)",
+)
+
+
+def _rows(results: dict[str, dict]) -> list[list[str]]:
+    rows = []
+    for name, res in results.items():
+        for i, (controller_name, f) in enumerate(res["controllers"].items()):
+            rows.append(
+                [
+                    name if i == 0 else "",
+                    str(res["signals"]) if i == 0 else "",
+                    controller_name,
+                    f"{res['build_s']:.2f}" if i == 0 else "",
+                    f"{res['compile_s']:.2f}" if i == 0 else "",
+                    f"{f['wall_min_s']:.3f} / {f['wall_median_s']:.3f}",
+                    f"{f['cpu_min_s']:.3f} / {f['cpu_median_s']:.3f}",
+                    f"{f['vehicle_steps_per_s_best'] / 1e6:.1f} / "
+                    f"{f['vehicle_steps_per_s_median'] / 1e6:.1f}",
+                    f"{f['att']:.1f}",
+                    f"{f['finished']} / {f['entered']}",
+                    *_cityflow_text(f),
+                    _speedup_text(f),
+                ]
+            )
+    return rows
 
 
 def print_table(results: dict[str, dict], repeats: int) -> None:
     from rich.console import Console
     from rich.table import Table
 
-    table = Table(title=f"C2T engine: {SIM_SECONDS:g} simulated s, best / median of {repeats}")
-    for column in ("scenario", "signals", "controller", "build s", "compile s"):
-        table.add_column(column, no_wrap=True)
-    for column in (
-        "wall s",
-        "CPU s",
-        "M veh-steps/s",
-        "ATT s",
-        "finished / entered",
-        "CityFlow wall s",
-    ):
-        table.add_column(column, justify="right", no_wrap=True)
-    table.add_column("speed-up", justify="right", no_wrap=True)
-    for name, res in results.items():
-        for i, (controller_name, f) in enumerate(res["controllers"].items()):
-            cityflow = f.get("cityflow")
-            table.add_row(
-                name if i == 0 else "",
-                str(res["signals"]) if i == 0 else "",
-                controller_name,
-                f"{res['build_s']:.2f}" if i == 0 else "",
-                f"{res['compile_s']:.2f}" if i == 0 else "",
-                f"{f['wall_min_s']:.3f} / {f['wall_median_s']:.3f}",
-                f"{f['cpu_min_s']:.3f} / {f['cpu_median_s']:.3f}",
-                f"{f['vehicle_steps_per_s_best'] / 1e6:.1f} / "
-                f"{f['vehicle_steps_per_s_median'] / 1e6:.1f}",
-                f"{f['att']:.1f}",
-                f"{f['finished']} / {f['entered']}",
-                f"{cityflow['wall_min_s']:.2f} / {cityflow['wall_median_s']:.2f}"
-                if cityflow
-                else "-",
-                _speedup_text(f),
-            )
-        table.add_section()
+    table = Table(title=f"{SIM_SECONDS:g} simulated s, best / median of {repeats}, interleaved")
+    for k, column in enumerate(_COLUMNS):
+        table.add_column(column, justify="left" if k < 3 else "right", no_wrap=True)
+    for row in _rows(results):
+        if row[0] and table.rows:
+            table.add_section()
+        table.add_row(*row)
     # a wide console when piped (into a log file), where rich would otherwise use 80 columns
-    Console(width=None if sys.stdout.isatty() else 200).print(table)
+    Console(width=None if sys.stdout.isatty() else 250).print(table)
 
 
 def results_block(doc: dict) -> str:
@@ -310,17 +322,16 @@ def results_block(doc: dict) -> str:
     m = doc["machine"]
     probe = doc.get("compile_probe") or {}
     lines = [
-        f"## {m['date']} · commit {m['git_commit']}"
+        f"## sim_speed {m['date']} · commit {m['git_commit']}"
         + (" (c2t_env modified)" if m["c2t_env_modified"] else ""),
         "",
         f"{m['cpu_model'] or m['processor'] or m['machine']} ({m['machine']}), {m['cpu_count']} "
         f"CPUs, Python {m['python']}, numpy {m['numpy']}, numba {m['numba']}. "
         f"{doc['seconds']:g} simulated s, dt 1 s, timing {doc['timing']}, best / median of "
-        f"{doc['repeats']} runs (wall s and CPU s of this process; M veh-steps/s and speed-up "
-        f"from wall s, CityFlow's figures being wall s on an idle machine). Load average "
-        f"(1/5/15 min) at the start "
+        f"{doc['repeats']} runs, C2T's and CityFlow's interleaved in one process (wall s and CPU s "
+        f"of this process; M veh-steps/s from wall s). Load average (1/5/15 min) at the start "
         f"{', '.join(str(x) for x in doc['load_average_at_start'])}, at the end "
-        f"{', '.join(str(x) for x in m['load_average_1_5_15_min'])}.",
+        f"{', '.join(str(x) for x in m['load_average_1_5_15_min'])}. {doc['cityflow_note']}",
         "",
     ]
     if probe:
@@ -331,30 +342,14 @@ def results_block(doc: dict) -> str:
             parts.append(f"a fresh process with the disk cache {probe['warm']['kernels_s']:.1f} s")
         lines += ["Kernels on grid_3x4: " + ", ".join(parts) + ".", ""]
     lines += [
-        "| scenario | controller | build s | compile s | wall s | CPU s | M veh-steps/s | ATT s "
-        "| finished / entered | CityFlow wall s | speed-up |",
-        "|---|---|---|---|---|---|---|---|---|---|---|",
+        "| " + " | ".join(c for c in _COLUMNS if c != "signals") + " |",
+        "|" + "---|" * (len(_COLUMNS) - 1),
     ]
-    for name, res in doc["scenarios"].items():
-        for controller_name, f in res["controllers"].items():
-            cityflow = f.get("cityflow")
-            cityflow_text = (
-                f"{cityflow['wall_min_s']:.2f} / {cityflow['wall_median_s']:.2f}"
-                if cityflow
-                else "-"
-            )
-            lines.append(
-                f"| {name} | {controller_name} | {res['build_s']:.2f} | {res['compile_s']:.2f} "
-                f"| {f['wall_min_s']:.3f} / {f['wall_median_s']:.3f} "
-                f"| {f['cpu_min_s']:.3f} / {f['cpu_median_s']:.3f} "
-                f"| {f['vehicle_steps_per_s_best'] / 1e6:.1f} / "
-                f"{f['vehicle_steps_per_s_median'] / 1e6:.1f} "
-                f"| {f['att']:.1f} | {f['finished']} / {f['entered']} "
-                f"| {cityflow_text} "
-                f"| {_speedup_text(f)} |"
-            )
+    for row in _rows(doc["scenarios"]):
+        del row[1]
+        lines.append("| " + " | ".join(row) + " |")
     for name, why in doc["skipped"].items():
-        lines.append(f"| {name} | skipped: {why} | | | | | | | | | |")
+        lines.append(f"| {name} | skipped: {why} |" + " |" * (len(_COLUMNS) - 3))
     return "\n".join(lines) + "\n"
 
 
@@ -368,8 +363,8 @@ it measured; compare figures only within a block (same machine, same code).
 
 def main(argv: list[str] | None = None) -> int:
     parser = argparse.ArgumentParser(
-        description="Time C2T's engine on 3600 simulated seconds of FixedTime and MaxPressure "
-        "and compare with CityFlow's figures on this machine kind (REFERENCE.md section 3).",
+        description="Time C2T's engine on 3600 simulated seconds of FixedTime and MaxPressure, "
+        "and CityFlow's on the same runs in the same process (interleaved).",
         epilog="examples:\n  python benchmarks/sim_speed.py\n"
         "  python benchmarks/sim_speed.py --quick\n"
         "  python benchmarks/sim_speed.py --scenarios jinan_1,hangzhou_1 --repeats 8\n",
@@ -396,6 +391,9 @@ def main(argv: list[str] | None = None) -> int:
         help="2 repeats of grid_3x4 and jinan_1, no compile probes, nothing saved",
     )
     parser.add_argument("--no-save", action="store_true", help="do not write the results files")
+    parser.add_argument(
+        "--no-cityflow", action="store_true", help="time C2T only, not CityFlow beside it"
+    )
     args = parser.parse_args(argv)
 
     from c2t_env.engine import SignalTiming
@@ -412,13 +410,28 @@ def main(argv: list[str] | None = None) -> int:
         SignalTiming(30.0, 3.0, 0.0) if args.timing == "cityflow" else SignalTiming(30.0, 3.0, 2.0)
     )
 
+    from c2t_env.oracle import OracleUnavailableError, import_cityflow
+
+    with_cityflow = timing.all_red == 0 and not args.no_cityflow
+    cityflow_note = "CityFlow: the oracle build of c2t_env.oracle, thread_num 1."
+    if with_cityflow:
+        try:
+            import_cityflow()
+        except OracleUnavailableError as exc:
+            with_cityflow = False
+            cityflow_note = f"CityFlow not run: {exc}"
+            print(cityflow_note, file=sys.stderr)
+    elif timing.all_red:
+        cityflow_note = "CityFlow not run: it has no all-red state."
+    else:
+        cityflow_note = "CityFlow not run (--no-cityflow)."
     load_at_start = [round(x, 2) for x in os.getloadavg()]
     results: dict[str, dict] = {}
     skipped: dict[str, str] = {}
     for name in names:
         try:
             print(f"{name}: running ...", file=sys.stderr, flush=True)
-            results[name] = bench_scenario(name, repeats, SIM_SECONDS, timing)
+            results[name] = bench_scenario(name, repeats, SIM_SECONDS, timing, with_cityflow)
         except C2TError as exc:
             skipped[name] = str(exc).split(". ")[0]
             print(f"{name}: skipped: {exc}", file=sys.stderr)
@@ -444,13 +457,14 @@ def main(argv: list[str] | None = None) -> int:
                 f"(imports {got['import_s']:.2f} s) on grid_3x4"
             )
     jinan = results.get("jinan_1", {}).get("controllers", {}).get("fixedtime")
-    if jinan:
+    if jinan and "cityflow" in jinan:
+        cf = jinan["cityflow"]
         print(
             f"Jinan 1 FixedTime: C2T {jinan['wall_min_s']:.3f} s min / "
-            f"{jinan['wall_median_s']:.3f} s median vs CityFlow 1.02 / 1.11 s: "
-            f"{jinan['speedup_min']:.1f}× / {jinan['speedup_median']:.1f}× faster; "
-            f"{jinan['vehicle_steps_per_s_best'] / 1e6:.1f} M vehicle-steps/s vs about 2.5 M "
-            f"(by CPU time {jinan['cpu_min_s']:.3f} s: {jinan['speedup_cpu_min']:.1f}×)"
+            f"{jinan['wall_median_s']:.3f} s median vs CityFlow {cf['wall_min_s']:.2f} / "
+            f"{cf['wall_median_s']:.2f} s: {jinan['speedup_wall_min']:.1f}× / "
+            f"{jinan['speedup_wall_median']:.1f}× faster (CPU {jinan['speedup_cpu_min']:.1f}× / "
+            f"{jinan['speedup_cpu_median']:.1f}×); ATT {jinan['att']:.2f} s vs {cf['att']:.2f} s"
         )
     for name, why in skipped.items():
         print(f"skipped {name}: {why}")
@@ -466,6 +480,7 @@ def main(argv: list[str] | None = None) -> int:
         "repeats": repeats,
         "load_average_at_start": load_at_start,
         "compile_probe": probe,
+        "cityflow_note": cityflow_note,
         "scenarios": results,
         "skipped": skipped,
     }

@@ -200,8 +200,9 @@ def build_parser() -> argparse.ArgumentParser:
         "--phases",
         default="auto",
         choices=("auto", "4", "8", "all"),
-        help="phases a controller picks from: auto = phases 1-4 of the datasets' 9-phase layout "
-        "(else all), 4, 8 = phases 1-8, all (default: %(default)s)",
+        help="phases a controller picks from: auto = the green phases (phases 1-4 in the "
+        "datasets' 9-phase layout), 4 / 8 = the first four / eight greens, all = every phase; "
+        "transition phases (all-red or right turns only) are not greens (default: %(default)s)",
     )
     sim.add_argument("--json", metavar="OUT.json", help="also write the metrics and settings here")
     sim.add_argument(

@@ -107,43 +107,77 @@ def timing_preset(name: str) -> SignalTiming:
         raise ConfigError(f"unknown signal timing preset {name!r}; valid: {valid}") from None
 
 
-def _green_phases(network: Network, inter: int, phase_set: str) -> list[int]:
-    """Local indices of the phases a controller may pick at intersection ``inter``."""
-    lo, hi = (
-        network.intersection_phase_offsets[inter],
-        network.intersection_phase_offsets[inter + 1],
+#: The choices of ``phase_set`` (see :func:`controlled_phases`).
+PHASE_SETS = ("auto", "4", "8", "all")
+
+
+def classify_phases(network: Network, inter: int) -> tuple[list[int], list[int]]:
+    """Split intersection ``inter``'s light phases into greens and transitions.
+
+    A phase is a *transition* (a yellow or clearance interval, not a green to choose) when every
+    road link it makes available turns right, none included (an all-red), while another phase
+    of the intersection serves a through or left movement. The datasets' phase 0 (right turns
+    only, 5 s) is one; so is each short phase of a layout that alternates greens with all-red or
+    right-turn-only intervals. Every other phase is a green.
+
+    Args:
+        network: The road network.
+        inter: The intersection's index.
+
+    Returns:
+        ``(greens, transitions)``: local (file) phase indices of each kind, in file order.
+    """
+    lo = int(network.intersection_phase_offsets[inter])
+    hi = int(network.intersection_phase_offsets[inter + 1])
+    right_only = []
+    for p in range(lo, hi):
+        links = network.phase_roadlinks[
+            network.phase_roadlink_offsets[p] : network.phase_roadlink_offsets[p + 1]
+        ]
+        right_only.append(bool(np.all(network.roadlink_type[links] == TURN_RIGHT)))
+    if all(right_only):  # nothing but right turns anywhere: each phase is a green
+        return list(range(hi - lo)), []
+    greens = [k for k, r in enumerate(right_only) if not r]
+    transitions = [k for k, r in enumerate(right_only) if r]
+    return greens, transitions
+
+
+def controlled_phases(network: Network, inter: int, phase_set: str) -> list[int]:
+    """Local indices of the phases a controller may pick at intersection ``inter``.
+
+    ``auto``: the green phases (:func:`classify_phases`); in the datasets' 9-phase layout (one
+    transition, phase 0, then eight greens: four two-movement pairs, then four one-approach
+    phases) the first four, the 4-phase setting of the benchmarks. ``4`` and ``8``: the first
+    four or eight green phases. ``all``: every phase of the file, transitions included.
+
+    Raises:
+        ConfigError: For an unknown ``phase_set``, an intersection with fewer green phases than
+            asked for, or one whose phases are all transitions (naming it and saying why).
+    """
+    if phase_set not in PHASE_SETS:
+        raise ConfigError(f"phase_set must be one of {', '.join(PHASE_SETS)}; got {phase_set!r}")
+    n = int(
+        network.intersection_phase_offsets[inter + 1] - network.intersection_phase_offsets[inter]
     )
-    n = hi - lo
-    sets = [
-        set(
-            network.phase_roadlinks[
-                network.phase_roadlink_offsets[p] : network.phase_roadlink_offsets[p + 1]
-            ].tolist()
-        )
-        for p in range(lo, hi)
-    ]
-    # The datasets' layout: phase 0 (right turns only) is a subset of every other phase; it is
-    # the yellow phase of LLMLight and Advanced-CoLight, never a controller's choice.
-    yellow_layout = n >= 5 and all(sets[0] <= s for s in sets[1:])
-    if phase_set == "auto":
-        return list(range(1, 5)) if yellow_layout else list(range(n))
-    if phase_set == "4":
-        if not yellow_layout:
-            raise ConfigError(
-                f"phase_set='4' needs the datasets' 9-phase layout, but intersection "
-                f"{network.intersection_ids[inter]} has {n} phases"
-            )
-        return list(range(1, 5))
-    if phase_set == "8":
-        if not (yellow_layout and n >= 9):
-            raise ConfigError(
-                f"phase_set='8' needs the datasets' 9-phase layout, but intersection "
-                f"{network.intersection_ids[inter]} has {n} phases"
-            )
-        return list(range(1, 9))
     if phase_set == "all":
         return list(range(n))
-    raise ConfigError(f"phase_set must be 'auto', '4', '8' or 'all', got {phase_set!r}")
+    greens, transitions = classify_phases(network, inter)
+    name = network.intersection_ids[inter]
+    if not greens:
+        raise ConfigError(  # pragma: no cover - classify_phases never leaves none
+            f"intersection {name}: none of its {n} phases is a green"
+        )
+    if phase_set == "auto":
+        datasets_layout = transitions == [0] and len(greens) == 8
+        return greens[:4] if datasets_layout else greens
+    want = int(phase_set)
+    if len(greens) < want:
+        raise ConfigError(
+            f"phase_set={phase_set!r} needs {want} green phases, but intersection {name} has "
+            f"{len(greens)} (phases {greens}) besides {len(transitions)} transition phase(s) "
+            f"{transitions} (all-red or right turns only)"
+        )
+    return greens[:want]
 
 
 class Engine:
@@ -155,8 +189,10 @@ class Engine:
         seed: Seed of the only random choice (a vehicle's first lane where several lead on).
         timing: Signal timing (yellow and all-red on a phase change; ``green`` is used by
             controllers and the env).
-        phase_set: Which light phases controllers pick from: ``auto`` (phases 1-4 of the datasets'
-            9-phase layout, else all phases), ``4``, ``8`` (phases 1-8) or ``all``.
+        phase_set: Which light phases controllers pick from (:func:`controlled_phases`):
+            ``auto`` (the green phases, phases 1-4 in the datasets' 9-phase layout), ``4`` or
+            ``8`` (the first four or eight greens), or ``all``; transitions (all-red or right
+            turns only, :func:`classify_phases`) are not greens.
         horizon: Seconds of demand to lay out in advance; stepping beyond extends it.
         turn_speed: Speed cap (m/s) on turning lane links.
         harsh_brake: Acceleration (m/s^2, negative) below which braking counts as harsh.
@@ -226,8 +262,11 @@ class Engine:
         inter_signal[signals] = np.arange(len(signals), dtype=np.int32)
         green_offsets = [0]
         green_phases: list[int] = []
+        self.signal_transition_phases = tuple(
+            tuple(classify_phases(net, int(i))[1]) for i in signals
+        )
         for i in signals:
-            local = _green_phases(net, int(i), self.phase_set)
+            local = controlled_phases(net, int(i), self.phase_set)
             green_phases.extend(int(net.intersection_phase_offsets[i]) + k for k in local)
             green_offsets.append(len(green_phases))
         self.signal_green_offsets = np.asarray(green_offsets, dtype=np.int32)

@@ -131,22 +131,15 @@ def scenario_files(engine: Engine, out_dir: str | os.PathLike) -> tuple[Path, Pa
 
 
 def _transition_phase(engine: Engine, signal: int) -> int:
-    """The file phase index CityFlow runs during a change: one whose road links are available in
-    every other phase (the datasets' phase 0, right turns only)."""
-    net = engine.network
-    inter = int(engine.signal_intersections[signal])
-    lo, hi = net.intersection_phase_offsets[inter], net.intersection_phase_offsets[inter + 1]
-    links = [
-        set(net.phase_roadlinks[net.phase_roadlink_offsets[p] : net.phase_roadlink_offsets[p + 1]])
-        for p in range(lo, hi)
-    ]
-    for k, own in enumerate(links):
-        if all(own <= other for j, other in enumerate(links) if j != k):
-            return k
-    raise ConfigError(
-        f"intersection {engine.signal_ids[signal]} has no phase whose road links are green in "
-        "every other phase, so CityFlow cannot run a yellow there; use yellow=0"
-    )
+    """The file phase index CityFlow runs during a change: the intersection's first transition
+    phase (the datasets' phase 0, right turns only; see :func:`c2t_env.engine.classify_phases`)."""
+    transitions = engine.signal_transition_phases[signal]
+    if not transitions:
+        raise ConfigError(
+            f"intersection {engine.signal_ids[signal]} has no transition phase (all-red or right "
+            "turns only) for CityFlow to run as the yellow; use yellow=0"
+        )
+    return transitions[0]
 
 
 class CityFlowEngine:

@@ -16,7 +16,13 @@ import numpy as np
 import pytest
 from reference_sim import corridor_scenario, grid_scenario, ring_vehicles, scenario_from, vehicle
 
-from c2t_env.controllers import FixedTimeController, MaxPressureController, run_controller
+from c2t_env.controllers import (
+    ControllerLoop,
+    FixedTimeController,
+    MaxPressureController,
+    make_controller,
+    run_controller,
+)
 from c2t_env.core.state import (
     C_DILEMMA,
     C_FOLLOW_OVERLAPS,
@@ -30,12 +36,12 @@ from c2t_env.core.state import (
     RED,
     YELLOW,
 )
-from c2t_env.engine import TIMING_PRESETS, Engine, SignalTiming, timing_preset
+from c2t_env.engine import TIMING_PRESETS, Engine, SignalTiming, classify_phases, timing_preset
 from c2t_env.errors import ConfigError
 from c2t_env.metrics import network_metrics
 from c2t_env.scenarios import get_scenario
 from c2t_env.scenarios.loader import load_scenario
-from c2t_env.scenarios.network import V_MAX_NEG_ACC
+from c2t_env.scenarios.network import V_MAX_NEG_ACC, Scenario
 from c2t_env.scenarios.synthetic import grid_roadnet
 
 DATA = Path(__file__).parent / "data"
@@ -154,16 +160,77 @@ def test_phase_sets_on_the_datasets_layout():
     assert every.green_phase_ids(3).tolist() == list(range(9))
 
 
-def test_phase_sets_on_another_layout():
+def _one_signal(phases: list[dict]) -> Scenario:
+    """A 1x1 grid whose light runs ``phases`` (built from the datasets' nine)."""
     roadnet = grid_roadnet(1, 1)
     (real,) = (inter for inter in roadnet["intersections"] if not inter["virtual"])
-    lights = real["trafficLight"]
-    lights["lightphases"] = lights["lightphases"][1:3]  # two phases, no phase-0 yellow
-    scenario = scenario_from(roadnet, [], "two_phases")
-    assert Engine(scenario, horizon=10).green_phase_ids(0).tolist() == [0, 1]
-    for phase_set in ("4", "8"):
-        with pytest.raises(ConfigError, match="9-phase layout"):
-            Engine(scenario, phase_set=phase_set, horizon=10)
+    real["trafficLight"]["lightphases"] = phases
+    return scenario_from(roadnet, [], "layout")
+
+
+def _datasets_phases() -> list[dict]:
+    roadnet = grid_roadnet(1, 1)
+    (real,) = (inter for inter in roadnet["intersections"] if not inter["virtual"])
+    return real["trafficLight"]["lightphases"]
+
+
+def test_transition_phases_of_the_datasets_9_phase_layout():
+    scenario = grid_scenario(1, 1, rate=100, duration=60)
+    assert classify_phases(scenario.network, int(scenario.network.signalized[0])) == (
+        list(range(1, 9)),
+        [0],
+    )
+    engine = Engine(scenario, horizon=60)
+    assert engine.signal_transition_phases == ((0,),)
+    assert engine.green_phase_ids(0).tolist() == [1, 2, 3, 4]  # auto: the 4-phase setting
+    assert Engine(scenario, phase_set="4", horizon=60).green_phase_ids(0).tolist() == [1, 2, 3, 4]
+
+
+@pytest.mark.parametrize("clearance", ["right_turns", "all_red"])
+def test_a_layout_alternating_greens_and_transitions(clearance):
+    nine = _datasets_phases()
+    between = (
+        {"time": 3, "availableRoadLinks": nine[0]["availableRoadLinks"]}
+        if clearance == "right_turns"
+        else {"time": 2, "availableRoadLinks": []}
+    )
+    layout = [p for k in (1, 2, 3, 4) for p in (nine[k], between)]  # G T G T G T G T
+    scenario = _one_signal(layout)
+    greens, transitions = classify_phases(scenario.network, int(scenario.network.signalized[0]))
+    assert (greens, transitions) == ([0, 2, 4, 6], [1, 3, 5, 7])
+    for phase_set in ("auto", "4"):
+        engine = Engine(scenario, phase_set=phase_set, horizon=300)
+        assert engine.green_phase_ids(0).tolist() == [0, 2, 4, 6]
+    with pytest.raises(ConfigError, match=r"intersection_1_1 has 4 \(phases \[0, 2, 4, 6\]\)"):
+        Engine(scenario, phase_set="8", horizon=10)
+    # FixedTime cycles the four greens, 30 s each; the transitions are never run as greens
+    engine = Engine(scenario, timing=SignalTiming(30, 3, 0), horizon=300)
+    seen = []
+    loop = ControllerLoop(engine, make_controller("fixedtime"))
+    for _ in range(300):
+        loop.advance(1)
+        seen.append(int(engine.green_phase_ids(0)[engine.current_phases[0]]))
+    assert set(seen) == {0, 2, 4, 6}
+    assert seen[:30] == [0] * 30 and seen[33:63] == [2] * 30  # 30 s green, 3 s change
+
+
+def test_a_4_phase_layout_without_transitions():
+    nine = _datasets_phases()
+    scenario = _one_signal(nine[1:5])
+    assert classify_phases(scenario.network, int(scenario.network.signalized[0])) == (
+        [0, 1, 2, 3],
+        [],
+    )
+    assert Engine(scenario, horizon=10).green_phase_ids(0).tolist() == [0, 1, 2, 3]
+    assert Engine(scenario, phase_set="4", horizon=10).green_phase_ids(0).tolist() == [0, 1, 2, 3]
+    with pytest.raises(ConfigError, match="needs 8 green phases"):
+        Engine(scenario, phase_set="8", horizon=10)
+    two = _one_signal(nine[1:3])
+    assert Engine(two, horizon=10).green_phase_ids(0).tolist() == [0, 1]
+    with pytest.raises(
+        ConfigError, match="needs 4 green phases, but intersection intersection_1_1"
+    ):
+        Engine(two, phase_set="4", horizon=10)
 
 
 # ----------------------------------------------------------------------------- signals
