@@ -7,10 +7,15 @@ switch the next decision comes ``yellow + all_red + green`` seconds later, after
 seconds later (agents act at phase switches).
 
 * ``RandomController``: a uniformly random green phase (seeded).
-* ``FixedTimeController``: the green phases in order, ``green`` seconds each.
+* ``FixedTimeController``: the green phases in order, ``green`` seconds each (or, with
+  ``min_green``, the next phase only once the current one has been green that long: LLMLight's).
 * ``MaxPressureController``: the green phase with the largest pressure (sum over its movements of
   incoming minus outgoing vehicles per lane, see :mod:`c2t_env.layout`); the current phase wins
-  ties.
+  ties. Its options give LLMLight's variant: waiting vehicles, the whole exit road, first phase
+  on a tie.
+
+``ControllerLoop(change_in_green=True)`` times decisions as LLMLight does: every ``green``
+seconds, a change's yellow and all-red inside the interval.
 """
 
 from __future__ import annotations
@@ -59,9 +64,21 @@ class RandomController:
 
 
 class FixedTimeController:
-    """Each green phase in turn (FixedTime): every decision moves to the next phase."""
+    """Each green phase in turn (FixedTime).
+
+    Args:
+        min_green: ``None`` (default): every decision moves to the next phase. A number of
+            seconds: a decision moves on only if the current phase has been green at least that
+            long, else keeps it (LLMLight's FixedTime, which with 30 s decisions and a 5 s yellow
+            inside runs every phase after the first for 55 s).
+    """
 
     name = "fixedtime"
+
+    def __init__(self, min_green: float | None = None) -> None:
+        if min_green is not None and not min_green >= 0:
+            raise ConfigError(f"fixedtime min_green must be >= 0 s, got {min_green}")
+        self.min_green = None if min_green is None else float(min_green)
 
     def reset(self, engine: Engine) -> None:
         self._started = False
@@ -70,13 +87,40 @@ class FixedTimeController:
         if not self._started:
             self._started = True
             return np.zeros(engine.n_signals, dtype=np.int64)
-        return (engine.target_phases.astype(np.int64) + 1) % engine.n_green_phases
+        current = engine.target_phases.astype(np.int64)
+        following = (current + 1) % engine.n_green_phases
+        if self.min_green is None:
+            return following
+        done = engine.phase_elapsed >= self.min_green - 1e-9
+        return np.where(done, following, current)
 
 
 class MaxPressureController:
-    """The green phase with the largest pressure; ties keep the current phase (MaxPressure)."""
+    """The green phase with the largest pressure (MaxPressure).
+
+    Args:
+        counts: ``vehicles`` (default: vehicles on a lane) or ``waiting`` (vehicles slower than
+            0.1 m/s, LLMLight's "queue").
+        outgoing: ``mean`` (default: a movement's pressure is the mean count over its incoming
+            lanes minus the mean over its outgoing lanes, Advanced-MaxPressure's efficient
+            pressure) or ``sum`` (each incoming lane's count minus the sum over the exit road's
+            lanes, summed over the incoming lanes: LLMLight's).
+        keep_on_tie: True (default): the current phase wins a tie; False: the first of the
+            tied phases does (``numpy.argmax``, LLMLight's).
+    """
 
     name = "maxpressure"
+
+    def __init__(
+        self, counts: str = "vehicles", outgoing: str = "mean", keep_on_tie: bool = True
+    ) -> None:
+        if counts not in ("vehicles", "waiting"):
+            raise ConfigError(f"maxpressure counts must be 'vehicles' or 'waiting', got {counts!r}")
+        if outgoing not in ("mean", "sum"):
+            raise ConfigError(f"maxpressure outgoing must be 'mean' or 'sum', got {outgoing!r}")
+        self.counts = counts
+        self.outgoing = outgoing
+        self.keep_on_tie = bool(keep_on_tie)
 
     def reset(self, engine: Engine) -> None:
         self._layout = SignalLayout.build(engine.network, engine.signal_intersections)
@@ -105,13 +149,23 @@ class MaxPressureController:
 
     def phase_pressures(self, engine: Engine) -> np.ndarray:
         """Pressure of every green phase of every signal, flattened like the engine's list."""
-        pressure = self._layout.movement_pressure(engine.lane_vehicle_counts())
+        counts = (
+            engine.lane_vehicle_counts()
+            if self.counts == "vehicles"
+            else engine.lane_waiting_counts()
+        )
+        if self.outgoing == "mean":
+            pressure = self._layout.movement_pressure(counts)
+        else:
+            pressure = self._layout.movement_pressure_sum(counts)
         return np.bincount(self._rows, weights=pressure[self._links], minlength=self._n_green)
 
     def act(self, engine: Engine, due: np.ndarray) -> np.ndarray:
         flat = self.phase_pressures(engine)
         table = np.where(self._valid, flat[self._flat], -np.inf)
         best = table.argmax(axis=1)
+        if not self.keep_on_tie:
+            return best
         current = engine.target_phases.astype(np.int64)
         rows = np.arange(engine.n_signals)
         keep = table[rows, current] >= table[rows, best]
@@ -144,6 +198,9 @@ class ControllerLoop:
         on_decision: Called as ``on_decision(engine, due)`` after every decision point, with
             ``due`` the boolean mask of the signals that just decided (for sampling metrics and
             intersection records).
+        change_in_green: False (default, the paper's): after a switch the next decision comes
+            yellow + all-red + green seconds later. True (LLMLight's): every ``green`` seconds,
+            the change taken out of the new phase's green.
     """
 
     def __init__(
@@ -152,10 +209,12 @@ class ControllerLoop:
         controller: Controller,
         *,
         on_decision: Callable[[Engine, np.ndarray], None] | None = None,
+        change_in_green: bool = False,
     ) -> None:
         self.engine = engine
         self.controller = controller
         self.on_decision = on_decision
+        self.change_in_green = bool(change_in_green)
         timing = engine.timing
         self._green_steps = round(timing.green / engine.dt)
         self._change_steps = round(timing.change_time / engine.dt)
@@ -176,7 +235,7 @@ class ControllerLoop:
                 wanted = np.asarray(self.controller.act(engine, due), dtype=np.int64)
                 switched = engine.set_phases(np.where(due, wanted, -1))
                 next_decision[due] = now + self._green_steps
-                if now > 0:  # at time 0 a request takes effect at once (no change interval)
+                if now > 0 and not self.change_in_green:  # at time 0 a request is immediate
                     next_decision[due & switched] += self._change_steps
                 if self.on_decision is not None:
                     self.on_decision(engine, due)

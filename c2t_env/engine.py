@@ -281,6 +281,8 @@ class Engine:
             else np.zeros(0)
         ).astype(np.int32)
         roadlink_signal = inter_signal[net.roadlink_intersection].astype(np.int32)
+        #: signal at the end of each road (whose incoming lanes its lanes are), or -1
+        self.road_end_signal = inter_signal[net.road_end].astype(np.int32)
 
         # drivables
         link_start = net.lanelink_start_lane
@@ -447,6 +449,8 @@ class Engine:
         self._veh_step = veh_step
         self._veh_first_lane = first_lane
         self._veh_priority = priority
+        route_len = np.diff(self._routes["route_offsets"])[self._flow_route[veh_flow]]
+        visit_offset = np.concatenate([[0], np.cumsum(route_len)]).astype(np.int64)
         self._horizon_steps = n_steps
         params = np.ascontiguousarray(self.flows.vehicle[veh_flow], dtype=np.float64)
         vmax = params[:, V_MAX_SPEED]
@@ -470,6 +474,8 @@ class Engine:
             veh_approach=vmax * vmax / params[:, V_USUAL_NEG_ACC] / 2.0 + vmax * self.dt * 2.0,
             veh_inv_max_speed=1.0 / vmax,
             veh_priority=priority,
+            veh_visit_offset=visit_offset,
+            n_real=len(veh_flow),
         )
         if hasattr(self, "_dyn") and n_old:
             self._dyn = self._grow_dynamic(self._dyn, len(veh_flow))
@@ -478,6 +484,7 @@ class Engine:
         net = self.network
         n_sig = len(self.signal_intersections)
         n_crosses = self.crosses.n_crosses
+        n_visits = int(self._static.veh_visit_offset[n_vehicles])
         return Dynamic(
             veh_state=np.full(n_vehicles, PENDING, dtype=np.int8),
             veh_drivable=np.full(n_vehicles, -1, dtype=np.int32),
@@ -494,7 +501,7 @@ class Engine:
             veh_stops=np.zeros(n_vehicles, dtype=np.int32),
             veh_wait=np.zeros(n_vehicles),
             veh_wait_total=np.zeros(n_vehicles),
-            veh_incoming_time=np.zeros(n_vehicles),
+            veh_link_wait=np.zeros(n_vehicles),
             veh_flags=np.zeros(n_vehicles, dtype=np.int8),
             veh_wait_next=np.full(n_vehicles, -1, dtype=np.int32),
             ring=np.full(self._ring_size, -1, dtype=np.int32),
@@ -522,6 +529,9 @@ class Engine:
             veh_next_blocker=np.full(n_vehicles, -1, dtype=np.int32),
             cross_notify_veh=np.full((n_crosses, 2), -1, dtype=np.int32),
             cross_notify_dist=np.zeros((n_crosses, 2)),
+            visit_enter=np.full(n_visits, -1.0),
+            visit_leave=np.full(n_visits, -1.0),
+            signal_was_empty=np.ones(n_sig, dtype=np.int8),
             lane_stopped=np.zeros(net.n_lanes, dtype=np.int32),
             lane_wait=np.zeros(net.n_lanes),
             lane_front=np.full(net.n_lanes, -1, dtype=np.int32),
@@ -535,7 +545,7 @@ class Engine:
         fields = {}
         for name in Dynamic._fields:
             old, new = getattr(dy, name), getattr(fresh, name)
-            if name.startswith("veh_") or name.startswith("move_"):
+            if name.startswith(("veh_", "move_", "visit_")):
                 new[: len(old)] = old
                 fields[name] = new
             else:

@@ -166,6 +166,16 @@ class SignalLayout:
         ) / np.maximum(n_out, 1)
         return mean_in - mean_out
 
+    def movement_pressure_sum(self, lane_counts: np.ndarray) -> np.ndarray:
+        """LLMLight's pressure of every road link, ``float64[n_roadlinks]``: summed over its
+        incoming lanes, each lane's count minus the sum over its outgoing lanes (the exit road's
+        lanes in the datasets)."""
+        counts = lane_counts.astype(np.float64)
+        n_in = np.diff(self.roadlink_in_offsets)
+        total_in = segment_sums(counts[self.roadlink_in_lanes], self.roadlink_in_offsets)
+        total_out = segment_sums(counts[self.roadlink_out_lanes], self.roadlink_out_offsets)
+        return total_in - n_in * total_out
+
 
 def segment_sums(values: np.ndarray, offsets: np.ndarray) -> np.ndarray:
     """Sums of ``values[offsets[k]:offsets[k+1]]`` for every k (empty segments give 0)."""

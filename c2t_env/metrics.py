@@ -18,12 +18,16 @@ Network metrics (:func:`network_metrics`), each over the episode so far:
 * ``harsh_brakes_per_km``: onsets of braking harder than -3 m/s^2 per vehicle-kilometre driven.
 * ``red_light_violations``: vehicles that entered a junction on red.
 * ``oscillation``: phase switches per decision over all signals, in [0, 1].
-* LLMLight's protocol (REFERENCE.md section 4), for comparison with published tables:
-  ``llm_att`` (s): per vehicle, the time spent on the signals' incoming lanes, unfinished vehicles
-  counted to now, averaged over vehicles that entered; ``aql`` (veh): mean over decision points of
-  the number of waiting (< 0.1 m/s) vehicles on the signals' incoming lanes; ``awt`` (s): mean over
-  decision points of the mean current waiting time (seconds since it last moved) of those vehicles.
-  ``aql`` and ``awt`` need an :class:`EpisodeRecorder` sampled at the decision points.
+* LLMLight's metrics (REFERENCE.md section 4, :mod:`c2t_env.protocols`), for comparison with
+  published tables: ``llm_att`` (s): per vehicle, its time on the signals' incoming lanes as
+  LLMLight measures it (seen there after a step: from the first such time to the first time it is
+  not; unfinished vehicles to now), averaged over the vehicles seen there; ``aql`` (veh): mean
+  over samples of the number of waiting (< 0.1 m/s) vehicles on the signals' incoming lanes;
+  ``awt`` (s): mean over samples of the mean current waiting time of the waiting vehicles (on the
+  incoming lanes, seconds since it last moved; or with ``wait_scope="network"``, LLMLight's: every
+  waiting running vehicle, a wait restarting on a new drivable). ``aql`` and ``awt`` need an
+  :class:`EpisodeRecorder`, sampled at the decision points or, under the ``llmlight`` protocol,
+  after every decision interval.
 
 Per-intersection records (:func:`intersection_records`), over the current decision interval
 (since the last :meth:`~c2t_env.engine.Engine.begin_interval`), one row per signal with the fields
@@ -57,6 +61,7 @@ from c2t_env.core.state import (
     T_SPEED_SUM,
 )
 from c2t_env.engine import TTC_BIN_WIDTH, Engine
+from c2t_env.errors import ConfigError
 from c2t_env.layout import APPROACH_SIDES, N_APPROACHES, SignalLayout
 
 #: Cap of the TTC histogram (s): percentiles at or above it are reported as this value.
@@ -107,13 +112,26 @@ def ttc_percentiles(hist: np.ndarray, quantiles: tuple[float, ...]) -> np.ndarra
 
 
 class EpisodeRecorder:
-    """Samples the LLMLight protocol's queue and waiting time at decision points.
+    """Samples LLMLight's queue (AQL) and waiting time (AWT) during an episode.
 
-    Pass :meth:`sample` as ``on_decision`` to :func:`c2t_env.controllers.run_controller`.
+    Pass :meth:`sample` as ``on_decision`` to :func:`c2t_env.controllers.run_controller`, or
+    let :func:`c2t_env.protocols.run_protocol` call it where the protocol samples.
+
+    Args:
+        engine: The engine.
+        layout: Its signal layout (derived from the network if not given).
+        wait_scope: ``incoming`` (default): AWT over the waiting vehicles on the signals'
+            incoming lanes, each wait counted since the vehicle last moved; ``network``:
+            LLMLight's, over every waiting running vehicle, a wait restarting on a new drivable.
     """
 
-    def __init__(self, engine: Engine, layout: SignalLayout | None = None) -> None:
+    def __init__(
+        self, engine: Engine, layout: SignalLayout | None = None, *, wait_scope: str = "incoming"
+    ) -> None:
+        if wait_scope not in ("incoming", "network"):
+            raise ConfigError(f"wait_scope must be 'incoming' or 'network', got {wait_scope!r}")
         self.engine = engine
+        self.wait_scope = wait_scope
         layout = layout or SignalLayout.build(engine.network, engine.signal_intersections)
         self._incoming = np.zeros(engine.network.n_lanes, dtype=bool)
         self._incoming[layout.incoming_lanes] = True
@@ -130,9 +148,15 @@ class EpisodeRecorder:
         stopped, wait = engine.lane_stop_stats()
         n_waiting = int(stopped[self._incoming].sum())
         self.queue_samples.append(float(n_waiting))
-        self.wait_samples.append(
-            float(wait[self._incoming].sum()) / n_waiting if n_waiting else 0.0
-        )
+        if self.wait_scope == "network":
+            dy = engine.state
+            waits = dy.veh_link_wait[dy.veh_state == RUNNING]
+            waits = waits[waits > 0.0]
+            self.wait_samples.append(float(waits.mean()) if len(waits) else 0.0)
+        else:
+            self.wait_samples.append(
+                float(wait[self._incoming].sum()) / n_waiting if n_waiting else 0.0
+            )
 
     @property
     def aql(self) -> float:
@@ -143,6 +167,38 @@ class EpisodeRecorder:
     def awt(self) -> float:
         """Mean sampled current waiting time (s), NaN before the first sample."""
         return float(np.mean(self.wait_samples)) if self.wait_samples else math.nan
+
+
+def llmlight_travel_time(engine: Engine) -> float:
+    """LLMLight's average travel time (s) so far (``llm_att``; ``utils/oneline.py``).
+
+    Per vehicle and signal: from the first time it was seen (after a step) on the signal's
+    incoming lanes to the last time it was seen gone from them, or to now if it never was; a
+    vehicle that comes back to a signal counts the time in between too, and one seen arriving at
+    a signal whose incoming lanes were empty one step before counts as having left at once (until
+    it leaves), as LLMLight's bookkeeping does. Summed over signals, averaged over the vehicles
+    seen on any signal's incoming lanes; 0 before any was.
+    """
+    dy, st = engine.state, engine.static
+    emitted = int(dy.counters[0])
+    offsets = st.veh_visit_offset[: emitted + 1]
+    n_visits = int(offsets[-1])
+    enter = dy.visit_enter[:n_visits]
+    seen = np.flatnonzero(enter >= 0.0)
+    if not len(seen):
+        return 0.0
+    vehicle = np.repeat(np.arange(emitted), np.diff(offsets))[seen]
+    position = seen - offsets[vehicle]
+    road = st.route_roads[st.route_offsets[st.veh_route[vehicle]] + position]
+    key = vehicle * max(engine.n_signals, 1) + engine.road_end_signal[road]
+    order = np.argsort(key, kind="stable")
+    key, enter_s, leave_s = key[order], enter[seen][order], dy.visit_leave[:n_visits][seen][order]
+    starts = np.flatnonzero(np.concatenate([[True], key[1:] != key[:-1]]))
+    first_enter = np.minimum.reduceat(enter_s, starts)
+    last_leave = np.maximum.reduceat(leave_s, starts)  # -1 where never seen leaving
+    spent = np.where(last_leave >= 0.0, last_leave, engine.time) - first_enter
+    per_vehicle = np.bincount(key[starts] // max(engine.n_signals, 1), weights=spent)
+    return float(per_vehicle[np.unique(vehicle)].mean())
 
 
 def network_metrics(engine: Engine, recorder: EpisodeRecorder | None = None) -> dict[str, float]:
@@ -162,10 +218,7 @@ def network_metrics(engine: Engine, recorder: EpisodeRecorder | None = None) -> 
     speed_var = t[T_SPEED_SQ_SUM] / vehicle_steps - mean_speed**2 if vehicle_steps else math.nan
     p10, p25, p50 = ttc_percentiles(dy.ttc_hist, (0.10, 0.25, 0.50))
     km = t[T_DISTANCE] / 1000.0
-    entered_mask = state >= RUNNING  # running or finished: they reached a lane
-    llm_att = (
-        float(dy.veh_incoming_time[:emitted][entered_mask].mean()) if entered_mask.any() else 0.0
-    )
+    llm_att = llmlight_travel_time(engine)
     counts = engine.counts()
     return {
         "time": now,

@@ -291,7 +291,7 @@ def emit_vehicles(st, dy, step, now):
 
 
 @_jit
-def enter_vehicles(st, dy):
+def enter_vehicles(st, dy, now):
     """The head of each entry buffer enters its lane if the lane's tail has moved far enough."""
     params = st.veh_params
     ring = dy.ring
@@ -318,6 +318,12 @@ def enter_vehicles(st, dy):
     counters = dy.counters
     n_lanes = st.n_lanes
     fronts = dy.front_scratch
+    owner_of = st.drv_owner
+    visit_offset = st.veh_visit_offset
+    visit_enter = dy.visit_enter
+    visit_leave = dy.visit_leave
+    was_empty = dy.signal_was_empty
+    seen_at = now + st.dt
     prev_drivable = dy.veh_prev_drivable
     link_enter = dy.veh_link_enter_step
     blocker = dy.veh_blocker
@@ -358,6 +364,10 @@ def enter_vehicles(st, dy):
         acc[v] = 0.0
         prev_drivable[v] = -1
         link_enter[v] = NOT_ON_LINK
+        if owner_of[lane] >= 0:  # seen on a signal's incoming lane after this step
+            visit_enter[visit_offset[v]] = seen_at
+            if was_empty[owner_of[lane]]:
+                visit_leave[visit_offset[v]] = seen_at
         blocker[v] = -1
         next_blocker[v] = -1
         if n > 0:
@@ -896,7 +906,12 @@ def move_vehicles(st, dy, step, now):
     stop_speed = st.stop_speed
     length = st.drv_length
     owner_of = st.drv_owner
-    incoming_of = st.drv_incoming
+    n_real = st.n_real
+    visit_offset = st.veh_visit_offset
+    visit_enter = dy.visit_enter
+    visit_leave = dy.visit_leave
+    was_empty = dy.signal_was_empty
+    seen_at = (step + 1) * dt  # LLMLight looks at the lanes after each step
     ring = dy.ring
     ring_offset = st.ring_offset
     ring_capacity = st.ring_capacity
@@ -926,7 +941,6 @@ def move_vehicles(st, dy, step, now):
     stops = dy.veh_stops
     wait = dy.veh_wait
     wait_total = dy.veh_wait_total
-    incoming_time = dy.veh_incoming_time
     flags_of = dy.veh_flags
     light = dy.roadlink_light
     sig_iv = dy.signal_interval
@@ -938,6 +952,7 @@ def move_vehicles(st, dy, step, now):
     inv_drv = st.drv_inv_max_speed
     prev_drivable = dy.veh_prev_drivable
     link_enter = dy.veh_link_enter_step
+    link_wait = dy.veh_link_wait
 
     n_moves = 0
     speed_sum = 0.0
@@ -949,7 +964,6 @@ def move_vehicles(st, dy, step, now):
             continue
         d_len = length[d]
         owner = owner_of[d]
-        incoming = incoming_of[d]
         inv_drv_max = inv_drv[d]
         base = ring_offset[d]
         cap = ring_capacity[d]
@@ -988,16 +1002,16 @@ def move_vehicles(st, dy, step, now):
                     stops[v] += 1
                 wait[v] += dt
                 wait_total[v] += dt
+                link_wait[v] += dt  # restarted below if the vehicle changes drivable
             else:
                 flags |= FLAG_MOVED
                 wait[v] = 0.0
+                link_wait[v] = 0.0
             flags_of[v] = flags
             # 1 / min(vehicle limit, lane limit)
             inv_free = max(inv_vmax[v], inv_drv_max)
             distance_of[v] += delta
             free_time[v] += delta * inv_free
-            if incoming:
-                incoming_time[v] += dt
             acc_of[v] = acc
             speed_of[v] = vn
             dis[v] = new_dis
@@ -1044,6 +1058,8 @@ def move_vehicles(st, dy, step, now):
         finished = False
         while x > length[d]:
             if d < n_lanes:
+                if owner_of[d] >= 0 and v < n_real:  # leaves a signal's incoming lane
+                    visit_leave[visit_offset[v] + rpos] = seen_at
                 nl = route_link(
                     route_link_table,
                     route_link_offsets,
@@ -1078,6 +1094,13 @@ def move_vehicles(st, dy, step, now):
             continue
         prev_drivable[v] = drivable[v]
         link_enter[v] = step if d >= n_lanes else NOT_ON_LINK
+        if d < n_lanes and owner_of[d] >= 0 and v < n_real:  # seen on an incoming lane
+            k = visit_offset[v] + rpos
+            visit_enter[k] = seen_at
+            if was_empty[owner_of[d]]:  # sic LLMLight: all seen after an empty look "left"
+                visit_leave[k] = seen_at
+        if speed_of[v] < stop_speed:
+            link_wait[v] = dt  # LLMLight restarts a waiting time on a new drivable
         drivable[v] = d
         dis[v] = x
         route_pos_of[v] = rpos
@@ -1097,6 +1120,7 @@ def move_vehicles(st, dy, step, now):
         n_keep += 1
 
     if n_keep == 0:
+        observe_signals(st, dy)
         return
     order = np.argsort(move_key[:n_keep], kind="mergesort")
     for i in range(n_keep):
@@ -1113,6 +1137,20 @@ def move_vehicles(st, dy, step, now):
             raise RuntimeError("c2t core: a drivable's vehicle queue overflowed")
         ring[ring_offset[d] + wrap(ring_head[d] + n, cap)] = v
         ring_count[d] = n + 1
+    observe_signals(st, dy)
+
+
+@_jit
+def observe_signals(st, dy):
+    """Which signals have no vehicle (shadows included) on their incoming lanes after the step:
+    LLMLight marks everyone it sees at such a signal one step later as having left it."""
+    owner_of = st.drv_owner
+    ring_count = dy.ring_count
+    was_empty = dy.signal_was_empty
+    was_empty[:] = 1
+    for d in range(st.n_lanes):
+        if owner_of[d] >= 0 and ring_count[d] > 0:
+            was_empty[owner_of[d]] = 0
 
 
 @_jit
@@ -1150,7 +1188,7 @@ def simulate(st, dy, n_steps):
         step = counters[C_STEP]
         now = step * dt
         emit_vehicles(st, dy, step, now)
-        enter_vehicles(st, dy)
+        enter_vehicles(st, dy, now)
         notify_crosses(st, dy)
         decide_speeds(st, dy)
         move_vehicles(st, dy, step, now)

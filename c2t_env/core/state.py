@@ -130,6 +130,8 @@ Static = namedtuple(
         "veh_approach",  # float64: junction-approach / leader-search distance (m), see kernels
         "veh_inv_max_speed",  # float64: 1 / maxSpeed
         "veh_priority",  # int64: distinct random priority, the last tie-break at a crossing
+        "veh_visit_offset",  # int64[n_vehicles + 1]: CSR of each vehicle's route positions
+        "n_real",  # int: vehicles of the schedule (rows past it are lane-change shadows)
     ],
 )
 
@@ -152,7 +154,7 @@ Dynamic = namedtuple(
         "veh_stops",  # int32: number of moving -> stopped transitions
         "veh_wait",  # float64: current uninterrupted time below stop_speed (s)
         "veh_wait_total",  # float64: total time below stop_speed while running (s)
-        "veh_incoming_time",  # float64: time spent on signals' incoming lanes (s)
+        "veh_link_wait",  # float64: current waiting time (< stop_speed) on this drivable (s)
         "veh_flags",  # int8: bit 0 moved once, bit 1 braking harshly
         "veh_wait_next",  # int32: next vehicle in the same entry buffer, or -1
         # drivables
@@ -183,6 +185,12 @@ Dynamic = namedtuple(
         "veh_link_enter_step",  # int64: step of entering the current lane link (else NOT_ON_LINK)
         "veh_blocker",  # int32: vehicle it yielded to in the last step, or -1
         "veh_next_blocker",  # int32: scratch, the one it yields to in this step
+        # LLMLight's view of each route position p of vehicle v, at visit_offset[v] + p: the time
+        # it was last seen arriving on that road's lanes, if the road ends at a signal, and the
+        # time it was seen gone (-1: not yet)
+        "visit_enter",  # float64[sum of route lengths]
+        "visit_leave",  # float64[sum of route lengths]
+        "signal_was_empty",  # int8[n_signals]: no vehicle on its incoming lanes after last step
         # junction crossings, rebuilt every step: [n_crosses, 2]
         "cross_notify_veh",  # int32: per side, the vehicle nearest the cross, or -1
         "cross_notify_dist",  # float64: its distance before the cross (negative: past it) (m)

@@ -27,6 +27,7 @@ from dataclasses import dataclass, field
 import numpy as np
 
 from c2t_env.crossings import std_sort
+from c2t_env.metrics import llmlight_travel_time
 from c2t_env.scenarios.loader import parse_flows, parse_roadnet
 from c2t_env.scenarios.network import (
     GO_STRAIGHT,
@@ -236,7 +237,7 @@ class Vehicle:
     stops: int = 0
     wait: float = 0.0
     wait_total: float = 0.0
-    incoming_time: float = 0.0
+    link_wait: float = 0.0
     moved: bool = False
     harsh: bool = False
     priority: int = 0  # the engine's random draw: the last tie-break at a crossing
@@ -418,6 +419,13 @@ class ReferenceSim:
         self.ttc_hist: dict[int, int] = {}
         for s in range(len(self.signals)):
             self._update_lights(s)
+        # LLMLight's bookkeeping of each signal's incoming lanes (see _observe_llmlight)
+        self.signal_lanes = [
+            [lane for lane in range(n_lanes) if self.owner[lane] == s]
+            for s in range(len(self.signals))
+        ]
+        self.llm_present: list[set[Vehicle]] = [set() for _ in self.signals]
+        self.llm_visits: list[dict[Vehicle, list[float]]] = [{} for _ in self.signals]
 
     @staticmethod
     def _zero() -> dict[str, float]:
@@ -569,6 +577,30 @@ class ReferenceSim:
         self._update_leaders()
         self._tick_signals()
         self.step_count += 1
+        self._observe_llmlight()
+
+    def _observe_llmlight(self) -> None:
+        """LLMLight's Intersection.update_current_measurements after a step: per signal, the
+        vehicles on its incoming lanes, first arrival and latest departure of each."""
+        now = self.step_count * self.dt
+        for s, visits in enumerate(self.llm_visits):
+            present = {v for lane in self.signal_lanes[s] for v in self.queue[lane]}
+            before = self.llm_present[s]
+            for v in present - before:
+                visits.setdefault(v, [now, math.nan])
+            for v in (present - before) if not before else (before - present):
+                visits[v][1] = now
+            self.llm_present[s] = present
+
+    def llm_att(self) -> float:
+        """LLMLight's average travel time (utils/oneline.py), unfinished visits to now."""
+        now = self.step_count * self.dt
+        per_vehicle: dict[int, float] = {}
+        for visits in self.llm_visits:
+            for v, (enter, leave) in visits.items():
+                spent = (now if math.isnan(leave) else leave) - enter
+                per_vehicle[v.index] = per_vehicle.get(v.index, 0.0) + spent
+        return sum(per_vehicle.values()) / len(per_vehicle) if per_vehicle else 0.0
 
     def _emit(self, now: float) -> None:
         while (
@@ -883,14 +915,13 @@ class ReferenceSim:
                         v.stops += 1
                     v.wait += dt
                     v.wait_total += dt
+                    v.link_wait += dt
                 else:
                     v.moved = True
-                    v.wait = 0.0
+                    v.wait = v.link_wait = 0.0
                 v_free = min(v.max_speed, self.max_speed[d])
                 v.distance += delta
                 v.free_time += delta / v_free
-                if self.incoming[d]:
-                    v.incoming_time += dt
                 v.acc, v.speed, v.dis = acc, vn, new_dis
                 speed_sum += vn
                 speed_sq_sum += vn * vn
@@ -940,6 +971,8 @@ class ReferenceSim:
                 continue
             v.prev_drivable = v.drivable
             v.link_enter_step = step if d >= self.n_lanes else NOT_ON_LINK
+            if v.speed < self.stop_speed:  # a waiting time restarts on a new drivable
+                v.link_wait = dt
             v.drivable, v.dis, v.route_pos = d, x, pos
             if d < self.n_lanes:
                 v.next_link = self.next_link(v.route, pos, d)
@@ -1012,7 +1045,7 @@ _VEHICLE_FIELDS = (  # twin attribute, engine field (compared for every vehicle 
     ("free_time", "veh_free_time"),
     ("wait", "veh_wait"),
     ("wait_total", "veh_wait_total"),
-    ("incoming_time", "veh_incoming_time"),
+    ("link_wait", "veh_link_wait"),
     ("leader", "veh_leader"),
     ("gap", "veh_gap"),
     ("prev_drivable", "veh_prev_drivable"),
@@ -1089,6 +1122,9 @@ def differences(sim: ReferenceSim, engine, tol: float = 1e-9, limit: int = 10) -
             buf and entry_buffer(engine, lane) != [v.index for v in buf]
         ):
             out.append(f"entry buffer {lane}: engine {entry_buffer(engine, lane)} twin {list(buf)}")
+    llm_att = llmlight_travel_time(engine)
+    if not close(llm_att, sim.llm_att()):
+        out.append(f"LLMLight travel time: engine {llm_att!r} twin {sim.llm_att()!r}")
     if dy.roadlink_light.tolist() != sim.light:
         out.append(f"lights: engine {dy.roadlink_light.tolist()} twin {sim.light}")
     for s, sig in enumerate(sim.signals):

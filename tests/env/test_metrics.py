@@ -16,7 +16,7 @@ from hypothesis import strategies as st
 from reference_sim import grid_scenario, ring_vehicles
 
 from c2t_env.controllers import RandomController, run_controller
-from c2t_env.core.state import C_MERGE_OVERLAPS, FINISHED, RUNNING
+from c2t_env.core.state import FINISHED, RUNNING
 from c2t_env.engine import TTC_BIN_WIDTH, TTC_BINS, Engine, SignalTiming
 from c2t_env.metrics import (
     RECORD_DTYPE,
@@ -82,7 +82,9 @@ def _followed_run(seconds: int = 300, seed: int = 2):
     n = len(dy.veh_state)
     harsh = np.zeros(n, dtype=bool)
     wait = np.zeros(n)
-    incoming_time = np.zeros(n)
+    link_wait = np.zeros(n)  # LLMLight's: restarts on a new drivable
+    visits: list[dict[int, list[float]]] = [{} for _ in range(engine.n_signals)]
+    present: list[set[int]] = [set() for _ in range(engine.n_signals)]
     lane_end_signal = np.full(engine.network.n_lanes, -1)
     sig_of = {int(i): s for s, i in enumerate(engine.signal_intersections)}
     for lane in range(engine.network.n_lanes):
@@ -113,14 +115,23 @@ def _followed_run(seconds: int = 300, seed: int = 2):
         now_harsh = dy.veh_acc[moved] < -3.0
         hand["harsh"] += int(np.count_nonzero(now_harsh & ~harsh[moved]))
         harsh[moved] = now_harsh
-        # current waiting time and time on the signals' incoming lanes
+        # current waiting times, since the vehicle last moved and on its current drivable
         slow = dy.veh_speed[moved] < 0.1
         wait[moved] = np.where(slow, wait[moved] + 1.0, 0.0)
-        start_lane = before_drv[moved]
-        on_incoming = (start_lane < engine.network.n_lanes) & (
-            lane_end_signal[np.minimum(start_lane, engine.network.n_lanes - 1)] >= 0
-        )
-        incoming_time[moved] += np.where(on_incoming, 1.0, 0.0)
+        same = dy.veh_drivable[moved] == before_drv[moved]
+        link_wait[moved] = np.where(slow, np.where(same, link_wait[moved], 0.0) + 1.0, 0.0)
+        # LLMLight's visits: who is on each signal's incoming lanes after the step
+        for sig in range(engine.n_signals):
+            now_in = {
+                v
+                for lane in np.flatnonzero(lane_end_signal == sig)
+                for v in ring_vehicles(engine, int(lane))
+            }
+            for v in now_in - present[sig]:
+                visits[sig].setdefault(v, [engine.time, math.nan])
+            for v in (now_in - present[sig]) if not present[sig] else (present[sig] - now_in):
+                visits[sig][v][1] = engine.time
+            present[sig] = now_in
         hand["speed_sum"] += float(dy.veh_speed[moved].sum())
         hand["vehicle_steps"] += len(moved)
         # metres driven, across drivable boundaries
@@ -137,8 +148,13 @@ def _followed_run(seconds: int = 300, seed: int = 2):
                 if d1 != link:  # drove through the whole lane link in this step
                     crossed += st_.drv_length[link]
             hand["distance"] += crossed + dy.veh_dis[v]
-    hand["wait"], hand["incoming_time"] = wait, incoming_time
-    assert dy.counters[C_MERGE_OVERLAPS] == 0  # clamped arrivals would change speeds after moving
+    per_vehicle: dict[int, float] = {}
+    for sig_visits in visits:
+        for v, (enter, leave) in sig_visits.items():
+            spent = (engine.time if math.isnan(leave) else leave) - enter
+            per_vehicle[v] = per_vehicle.get(v, 0.0) + spent
+    hand["wait"], hand["link_wait"] = wait, link_wait
+    hand["llm_att"] = sum(per_vehicle.values()) / len(per_vehicle)
     return engine, hand
 
 
@@ -175,15 +191,12 @@ def test_distance_speed_and_harsh_brakes_by_hand(followed):
     assert m["mean_speed"] == pytest.approx(hand["speed_sum"] / hand["vehicle_steps"])
 
 
-def test_waiting_and_incoming_times_by_hand(followed):
+def test_waiting_times_and_llmlight_travel_time_by_hand(followed):
     engine, hand = followed
     dy = engine.state
     assert np.allclose(dy.veh_wait, hand["wait"])
-    assert np.allclose(dy.veh_incoming_time, hand["incoming_time"])
-    entered = dy.veh_state >= RUNNING
-    assert network_metrics(engine)["llm_att"] == pytest.approx(
-        hand["incoming_time"][entered].mean()
-    )
+    assert np.allclose(dy.veh_link_wait, hand["link_wait"])
+    assert network_metrics(engine)["llm_att"] == pytest.approx(hand["llm_att"], rel=1e-12)
 
 
 def test_delay_and_stops_from_the_state(followed):
