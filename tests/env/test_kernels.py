@@ -27,7 +27,7 @@ from reference_sim import (
 )
 
 from c2t_env.controllers import make_controller, run_controller
-from c2t_env.core import kernels
+from c2t_env.core import kernels, rules
 from c2t_env.core.state import (
     C_FOLLOW_OVERLAPS,
     C_MERGE_OVERLAPS,
@@ -58,7 +58,7 @@ def _same(a: float, b: float) -> bool:
 @scalar
 @given(speeds, decels, speeds, decels, gaps, dts, st.floats(0.0, 5.0))
 def test_no_collision_speed_is_cityflows(v_lead, dec_lead, v_follow, dec_follow, gap, dt, target):
-    got = kernels.no_collision_speed(v_lead, dec_lead, v_follow, dec_follow, gap, dt, target)
+    got = rules.no_collision_speed(v_lead, dec_lead, v_follow, dec_follow, gap, dt, target)
     want = ref.no_collision_speed(v_lead, dec_lead, v_follow, dec_follow, gap, dt, target)
     assert _same(got, want)
 
@@ -80,18 +80,18 @@ def test_car_follow_speed_is_cityflows(
     speed, max_neg, usual_neg, min_gap, headway, lead_speed, lead_max_neg, lead_usual_neg, gap, dt
 ):
     args = (speed, max_neg, usual_neg, min_gap, headway, lead_speed, lead_max_neg, lead_usual_neg)
-    got = kernels.car_follow_speed(*args, gap, dt)
+    got = rules.car_follow_speed(*args, gap, dt)
     assert _same(got, ref.car_follow_speed(*args, gap, dt))
 
 
 def test_car_follow_speed_cases_by_hand():
     # 20 m behind a leader at the same 10 m/s: the headway term binds, (g + v dt/2) / (h + dt/2)
     # (the no-collision terms allow 12.5 and 50.5 m/s)
-    assert kernels.car_follow_speed(10.0, 4.5, 4.5, 2.5, 2.0, 10.0, 4.5, 4.5, 20.0, 1.0) == (
+    assert rules.car_follow_speed(10.0, 4.5, 4.5, 2.5, 2.0, 10.0, 4.5, 4.5, 20.0, 1.0) == (
         pytest.approx((20.0 + 10.0 - 5.0) / 2.5)
     )
     # touching a standing leader at speed: no speed avoids the collision
-    assert kernels.no_collision_speed(0.0, 4.5, 15.0, 4.5, 0.0, 1.0, 0.0) == -100.0
+    assert rules.no_collision_speed(0.0, 4.5, 15.0, 4.5, 0.0, 1.0, 0.0) == -100.0
 
 
 @scalar
@@ -104,7 +104,7 @@ def test_car_follow_speed_cases_by_hand():
     dt=dts,
 )
 def test_stop_before_speed_is_cityflows(speed, usual_pos, usual_neg, max_neg, distance, dt):
-    got = kernels.stop_before_speed(speed, usual_pos, usual_neg, max_neg, distance, dt)
+    got = rules.stop_before_speed(speed, usual_pos, usual_neg, max_neg, distance, dt)
     want = ref.stop_before_speed(speed, usual_pos, usual_neg, distance, dt)
     if want == -math.inf:
         # CityFlow divides by zero at the line; the kernel returns a finite value that the
@@ -118,19 +118,19 @@ def test_stop_before_speed_is_cityflows(speed, usual_pos, usual_neg, max_neg, di
 
 def test_stop_before_speed_by_hand():
     # far away: accelerate at usualPosAcc
-    assert kernels.stop_before_speed(5.0, 2.0, 4.5, 4.5, 100.0, 1.0) == 7.0
+    assert rules.stop_before_speed(5.0, 2.0, 4.5, 4.5, 100.0, 1.0) == 7.0
     # 2 * 10.5 / 10 = 2.1 steps to go: lose 1 / int(2.1) of the speed
-    assert kernels.stop_before_speed(10.0, 2.0, 4.5, 4.5, 10.5, 1.0) == pytest.approx(5.0)
+    assert rules.stop_before_speed(10.0, 2.0, 4.5, 4.5, 10.5, 1.0) == pytest.approx(5.0)
     # exactly 2 steps, but CityFlow's eps in (v + eps) makes it 1.999...: stop now
-    assert kernels.stop_before_speed(10.0, 2.0, 4.5, 4.5, 10.0, 1.0) == 0.0
+    assert rules.stop_before_speed(10.0, 2.0, 4.5, 4.5, 10.0, 1.0) == 0.0
     # half a step to go: v - v / 0.5 = -v (then floored by the caller)
-    assert kernels.stop_before_speed(10.0, 2.0, 4.5, 4.5, 2.5, 1.0) == pytest.approx(-10.0)
+    assert rules.stop_before_speed(10.0, 2.0, 4.5, 4.5, 2.5, 1.0) == pytest.approx(-10.0)
 
 
 @pytest.mark.parametrize("dt", [1.0, 0.5])
 def test_standing_vehicle_creeps_up_to_a_red_line(dt):
     # standing 10 m before the line: (0 + 2 dt) dt / 2 + (2 dt)^2 / 9 < 10, so CityFlow accelerates
-    assert kernels.stop_before_speed(0.0, 2.0, 4.5, 4.5, 10.0, dt) == pytest.approx(2.0 * dt)
+    assert rules.stop_before_speed(0.0, 2.0, 4.5, 4.5, 10.0, dt) == pytest.approx(2.0 * dt)
 
 
 # ----------------------------------------------------------------------------- emission rule
