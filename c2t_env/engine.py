@@ -24,6 +24,7 @@ from c2t_env.core.state import (
     C_EMITTED,
     C_FINISHED,
     C_RUNNING,
+    C_SHADOWS,
     C_STEP,
     C_WAITING,
     GREEN,
@@ -196,6 +197,8 @@ class Engine:
         horizon: Seconds of demand to lay out in advance; stepping beyond extends it.
         turn_speed: Speed cap (m/s) on turning lane links.
         harsh_brake: Acceleration (m/s^2, negative) below which braking counts as harsh.
+        lane_change: Vehicles change lanes, CityFlow's ``laneChange: true``
+            (:mod:`c2t_env.core.lanechange`); off by default, as in CityFlow.
 
     Raises:
         ConfigError: For an invalid option.
@@ -212,6 +215,7 @@ class Engine:
         horizon: float = 3600.0,
         turn_speed: float = TURN_SPEED,
         harsh_brake: float = HARSH_BRAKE,
+        lane_change: bool = False,
     ) -> None:
         if not isinstance(scenario, Scenario):
             raise ConfigError(f"Engine needs a Scenario, got {type(scenario).__name__}")
@@ -232,11 +236,14 @@ class Engine:
         self.turn_speed = float(turn_speed)
         self.harsh_brake = float(harsh_brake)
         self._seed = int(seed)
+        self.lane_change = bool(lane_change)
         for name, value in (("yellow", self.timing.yellow), ("all_red", self.timing.all_red)):
             steps = value / self.dt
             if abs(steps - round(steps)) > 1e-9:
                 raise ConfigError(f"signal timing {name}={value} s is not a multiple of dt={dt}")
         self._build_layout()
+        # lane-change shadows: at most one per lane at a time is far more than ever seen
+        self._n_pool = self.network.n_lanes if self.lane_change else 0
         self._horizon_steps = 0
         self._extend_schedule(self._seconds_to_steps(horizon))
         self.reset(seed)
@@ -315,6 +322,8 @@ class Engine:
             "ring_offset": ring_offset,
             "ring_capacity": capacity,
             "lane_index": net.lane_index.astype(np.int32),
+            "lane_road_lanes": np.diff(net.road_lane_offsets)[net.lane_road].astype(np.int32),
+            "lane_width": net.lane_width.astype(np.float64),
             "lane_out_offsets": net.lane_out_offsets.astype(np.int32),
             "lane_out_links": net.lane_out_lanelinks.astype(np.int32),
             "link_start_lane": link_start.astype(np.int32),
@@ -452,8 +461,34 @@ class Engine:
         route_len = np.diff(self._routes["route_offsets"])[self._flow_route[veh_flow]]
         visit_offset = np.concatenate([[0], np.cumsum(route_len)]).astype(np.int64)
         self._horizon_steps = n_steps
+        n_real = len(veh_flow)
+        n_pool = self._n_pool
         params = np.ascontiguousarray(self.flows.vehicle[veh_flow], dtype=np.float64)
         vmax = params[:, V_MAX_SPEED]
+        approach = vmax * vmax / params[:, V_USUAL_NEG_ACC] / 2.0 + vmax * self.dt * 2.0
+        veh_route = self._flow_route[veh_flow]
+        pool_rows = {
+            "veh_route": np.zeros(n_pool, dtype=np.int32),
+            "veh_first_lane": np.zeros(n_pool, dtype=np.int32),
+            "veh_emit_step": np.full(n_pool, np.iinfo(np.int64).max, dtype=np.int64),
+            "veh_params": np.ones((n_pool, params.shape[1])),
+            "veh_approach": np.zeros(n_pool),
+            "veh_inv_max_speed": np.zeros(n_pool),
+            "veh_priority": np.zeros(n_pool, dtype=np.int64),
+        }
+        if n_old and n_pool:  # shadows made so far keep their rows
+            for name in pool_rows:
+                pool_rows[name] = getattr(self._static, name)[n_old:].copy()
+        real_rows = {
+            "veh_route": veh_route,
+            "veh_first_lane": first_lane,
+            "veh_emit_step": veh_step,
+            "veh_params": params,
+            "veh_approach": approach,
+            "veh_inv_max_speed": 1.0 / vmax,
+            "veh_priority": priority,
+        }
+        rows = {name: np.concatenate([real_rows[name], pool_rows[name]]) for name in real_rows}
         self._static = Static(
             dt=self.dt,
             n_lanes=self.network.n_lanes,
@@ -467,24 +502,22 @@ class Engine:
             ttc_bin_width=TTC_BIN_WIDTH,
             **self._drv,
             **self._routes,
-            veh_route=self._flow_route[veh_flow],
-            veh_first_lane=first_lane,
-            veh_emit_step=veh_step,
-            veh_params=params,
-            veh_approach=vmax * vmax / params[:, V_USUAL_NEG_ACC] / 2.0 + vmax * self.dt * 2.0,
-            veh_inv_max_speed=1.0 / vmax,
-            veh_priority=priority,
+            **rows,
             veh_visit_offset=visit_offset,
-            n_real=len(veh_flow),
+            n_real=n_real,
+            lane_change=self.lane_change,
+            lc_seed=self._seed,
         )
         if hasattr(self, "_dyn") and n_old:
-            self._dyn = self._grow_dynamic(self._dyn, len(veh_flow))
+            self._dyn = self._grow_dynamic(self._dyn, n_old, len(veh_flow))
 
-    def _new_dynamic(self, n_vehicles: int) -> Dynamic:
+    def _new_dynamic(self, n_real: int) -> Dynamic:
         net = self.network
         n_sig = len(self.signal_intersections)
         n_crosses = self.crosses.n_crosses
-        n_visits = int(self._static.veh_visit_offset[n_vehicles])
+        n_visits = int(self._static.veh_visit_offset[n_real])
+        n_pool = self._n_pool
+        n_vehicles = n_real + n_pool  # the schedule's vehicles, then the lane-change shadow pool
         return Dynamic(
             veh_state=np.full(n_vehicles, PENDING, dtype=np.int8),
             veh_drivable=np.full(n_vehicles, -1, dtype=np.int32),
@@ -538,18 +571,44 @@ class Engine:
             move_vehicle=np.zeros(max(n_vehicles, 1), dtype=np.int32),
             move_key=np.zeros(max(n_vehicles, 1)),
             front_scratch=np.zeros(max(self.n_drivables, 1), dtype=np.int32),
+            veh_partner=np.full(n_vehicles, -1, dtype=np.int32),
+            veh_lc_target=np.full(n_vehicles, -1, dtype=np.int32),
+            veh_lc_from=np.full(n_vehicles, -1, dtype=np.int32),
+            veh_lc_dir=np.zeros(n_vehicles, dtype=np.int8),
+            veh_lc_offset=np.zeros(n_vehicles),
+            veh_lc_signal=np.zeros(n_vehicles, dtype=np.int8),
+            veh_lc_recv=np.full(n_vehicles, -1, dtype=np.int32),
+            veh_lc_leader=np.full(n_vehicles, -1, dtype=np.int32),
+            veh_lc_follower=np.full(n_vehicles, -1, dtype=np.int32),
+            veh_lc_leader_gap=np.zeros(n_vehicles),
+            veh_lc_follower_gap=np.zeros(n_vehicles),
+            veh_lc_last_change=np.zeros(n_vehicles),
+            shadow_free=np.arange(n_real + n_pool - 1, n_real - 1, -1, dtype=np.int32),
+            lc_buffer=np.zeros(max(n_vehicles, 1), dtype=np.int32),
         )
 
-    def _grow_dynamic(self, dy: Dynamic, n_vehicles: int) -> Dynamic:
-        fresh = self._new_dynamic(n_vehicles)
+    def _grow_dynamic(self, dy: Dynamic, n_old: int, n_new: int) -> Dynamic:
+        """The state with the schedule grown from ``n_old`` to ``n_new`` vehicles: the shadow
+        pool moves up behind the new vehicles, and every reference to a shadow with it."""
+        fresh = self._new_dynamic(n_new)
+        shift = n_new - n_old
         fields = {}
         for name in Dynamic._fields:
             old, new = getattr(dy, name), getattr(fresh, name)
-            if name.startswith(("veh_", "move_", "visit_")):
-                new[: len(old)] = old
+            if name.startswith(("veh_", "visit_")):
+                if name.startswith("veh_"):
+                    new[:n_old] = old[:n_old]
+                    new[n_new:] = old[n_old:]
+                else:
+                    new[: len(old)] = old
                 fields[name] = new
+            elif name in ("move_vehicle", "move_key", "lc_buffer", "shadow_free"):
+                fields[name] = new if name != "shadow_free" else old
             else:
                 fields[name] = old
+        for name in _VEHICLE_REFERENCES:
+            ids = fields[name]
+            ids[ids >= n_old] += shift
         return Dynamic(**fields)
 
     # ------------------------------------------------------------------ episode control
@@ -682,6 +741,7 @@ class Engine:
             "waiting": int(c[C_WAITING]),
             "running": int(c[C_RUNNING]),
             "finished": int(c[C_FINISHED]),
+            "shadows": int(c[C_SHADOWS]),
         }
 
     def average_travel_time(self) -> float:
@@ -759,6 +819,21 @@ class Engine:
 
 
 _DRAW_BLOCK = 4096
+
+#: Dynamic fields that hold vehicle indices (shifted with the shadow pool when the schedule grows).
+_VEHICLE_REFERENCES = (
+    "ring",
+    "veh_leader",
+    "veh_blocker",
+    "veh_next_blocker",
+    "veh_partner",
+    "veh_lc_recv",
+    "veh_lc_leader",
+    "veh_lc_follower",
+    "cross_notify_veh",
+    "lane_front",
+    "shadow_free",
+)
 
 
 def _block_draws(seed: int, stream: int, start: int, stop: int) -> np.ndarray:

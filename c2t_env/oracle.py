@@ -417,7 +417,7 @@ def compare(
         timing=SignalTiming(green, yellow, 0.0),
         seed=seed,
         horizon=seconds,
-        **({"lane_change": True} if lane_change else {}),
+        lane_change=lane_change,
     )
     theirs = CityFlowEngine(ours, lane_change=lane_change, seed=seed)
     return Comparison(

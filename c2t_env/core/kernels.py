@@ -27,10 +27,12 @@ from __future__ import annotations
 import numpy as np
 from numba import njit
 
+from c2t_env.core.lanechange import plan_lane_changes, settle_lane_changes
 from c2t_env.core.rules import (
     NOT_ON_LINK,
     car_follow_speed,
     must_yield,
+    no_collision_speed,
     route_link,
     stop_before_speed,
     wrap,
@@ -407,7 +409,8 @@ def path_leaders(st, dy, vehicles, n):
             cur = nxt
             rpos = npos
         leader_of[v] = leader
-        gap_of[v] = gap
+        if leader >= 0:  # sic CityFlow: without a leader the last gap stays (lane changes read it)
+            gap_of[v] = gap
 
 
 @_jit
@@ -580,6 +583,16 @@ def decide_speeds(st, dy):
     notify_veh = dy.cross_notify_veh
     notify_dist = dy.cross_notify_dist
     light = dy.roadlink_light
+    lane_change = st.lane_change
+    n_real = st.n_real
+    veh_route = st.veh_route
+    route_offsets = st.route_offsets
+    route_pos_of = dy.veh_route_pos
+    lc_recv = dy.veh_lc_recv
+    lc_leader = dy.veh_lc_leader
+    lc_follower = dy.veh_lc_follower
+    lc_follower_gap = dy.veh_lc_follower_gap
+    partner = dy.veh_partner
     ttc_hist = dy.ttc_hist
     sig_ttc = dy.signal_ttc_hist
     sig_iv = dy.signal_interval
@@ -625,13 +638,48 @@ def decide_speeds(st, dy):
                         dt,
                     ),
                 )
-                if speed > lead_speed:
+                if speed > lead_speed and v < n_real:  # shadows are no vehicles of their own
                     scaled = max(gap, 0.0) / (speed - lead_speed) * inv_bin
                     b = int(scaled) if scaled < n_bins else n_bins
                     ttc_hist[b] += 1
                     counters[C_TTC_SAMPLES] += 1
                     if owner >= 0:
                         sig_ttc[owner, b] += 1
+
+            # ---- lane changing: give way to a changer, brake for the end of a dead-end lane
+            if lane_change:
+                src = lc_recv[v]
+                if src >= 0 and lc_leader[src] != v:  # SimpleLaneChange::yieldSpeed
+                    tf = lc_follower[src]
+                    safe = 0.0
+                    if tf >= 0:
+                        safe = 0.5 * speed_of[tf] * speed_of[tf] / params[tf, V_MAX_NEG_ACC]
+                    y = no_collision_speed(
+                        speed_of[src],
+                        params[src, V_MAX_NEG_ACC],
+                        speed,
+                        params[v, V_MAX_NEG_ACC],
+                        lc_follower_gap[src] - safe,
+                        dt,
+                        0.0,
+                    )
+                    if y >= 0.0:
+                        vn = min(vn, y)
+                if not is_link and next_link_of[v] < 0:  # Router::onValidLane
+                    r = veh_route[v]
+                    if route_pos_of[v] < route_offsets[r + 1] - route_offsets[r] - 1:
+                        vn = min(
+                            vn,
+                            no_collision_speed(
+                                0.0,
+                                1.0,
+                                speed,
+                                params[v, V_MAX_NEG_ACC],
+                                d_len - dis[v],
+                                dt,
+                                params[v, V_MIN_GAP],
+                            ),
+                        )
 
             # ---- junction: red/yellow, full end lane, turn speed, then the crossings
             if is_link:
@@ -744,6 +792,14 @@ def decide_speeds(st, dy):
 
             next_speed[v] = max(vn, speed - params[v, V_MAX_NEG_ACC] * dt)
 
+    if lane_change:  # a changing vehicle and its shadow move together, at the lower speed
+        for s in range(n_real, partner.shape[0]):
+            v = partner[s]
+            if v >= 0:
+                both = min(next_speed[v], next_speed[s])
+                next_speed[v] = both
+                next_speed[s] = both
+
 
 @_jit
 def move_vehicles(st, dy, step, now):
@@ -837,40 +893,41 @@ def move_vehicles(st, dy, step, now):
                 counters[C_FOLLOW_OVERLAPS] += 1
             # statistics of this vehicle-step
             acc = (vn - speed) / dt
-            flags = flags_of[v]
-            if acc < harsh_brake:
-                if not flags & FLAG_HARSH:
-                    counters[C_HARSH] += 1
-                    if owner >= 0:
-                        sig_iv[owner, I_HARSH] += 1.0
-                flags |= FLAG_HARSH
-            else:
-                flags &= ~FLAG_HARSH
-            if vn < stop_speed:
-                if flags & FLAG_MOVED and speed >= stop_speed:
-                    stops[v] += 1
-                wait[v] += dt
-                wait_total[v] += dt
-                link_wait[v] += dt  # restarted below if the vehicle changes drivable
-            else:
-                flags |= FLAG_MOVED
-                wait[v] = 0.0
-                link_wait[v] = 0.0
-            flags_of[v] = flags
-            # 1 / min(vehicle limit, lane limit)
-            inv_free = max(inv_vmax[v], inv_drv_max)
-            distance_of[v] += delta
-            free_time[v] += delta * inv_free
             acc_of[v] = acc
             speed_of[v] = vn
             dis[v] = new_dis
-            speed_sum += vn
-            speed_sq_sum += vn * vn
-            distance_sum += delta
-            if owner >= 0:
-                sig_iv[owner, I_DELAY] += dt - delta * inv_free
-                sig_iv[owner, I_VEHICLE_STEPS] += 1.0
-                sig_iv[owner, I_SPEED_SUM] += vn
+            if v < n_real:  # a lane-change shadow is not a vehicle of its own
+                flags = flags_of[v]
+                if acc < harsh_brake:
+                    if not flags & FLAG_HARSH:
+                        counters[C_HARSH] += 1
+                        if owner >= 0:
+                            sig_iv[owner, I_HARSH] += 1.0
+                    flags |= FLAG_HARSH
+                else:
+                    flags &= ~FLAG_HARSH
+                if vn < stop_speed:
+                    if flags & FLAG_MOVED and speed >= stop_speed:
+                        stops[v] += 1
+                    wait[v] += dt
+                    wait_total[v] += dt
+                    link_wait[v] += dt  # restarted below if the vehicle changes drivable
+                else:
+                    flags |= FLAG_MOVED
+                    wait[v] = 0.0
+                    link_wait[v] = 0.0
+                flags_of[v] = flags
+                # 1 / min(vehicle limit, lane limit)
+                inv_free = max(inv_vmax[v], inv_drv_max)
+                distance_of[v] += delta
+                free_time[v] += delta * inv_free
+                speed_sum += vn
+                speed_sq_sum += vn * vn
+                distance_sum += delta
+                if owner >= 0:
+                    sig_iv[owner, I_DELAY] += dt - delta * inv_free
+                    sig_iv[owner, I_VEHICLE_STEPS] += 1.0
+                    sig_iv[owner, I_SPEED_SUM] += vn
             leader_stays = new_dis <= d_len
             leader_dis = new_dis
             leader_len = params[v, V_LENGTH]
@@ -901,6 +958,9 @@ def move_vehicles(st, dy, step, now):
     n_keep = 0
     for m in range(n_moves):
         v = move_vehicle[m]
+        if v >= n_real:  # a shadow past its lane's end: its change is abandoned (settle)
+            drivable[v] = -1
+            continue
         d = drivable[v]
         x = dis[v]
         rpos = route_pos_of[v]
@@ -969,7 +1029,6 @@ def move_vehicles(st, dy, step, now):
         n_keep += 1
 
     if n_keep == 0:
-        observe_signals(st, dy)
         return
     order = np.argsort(move_key[:n_keep], kind="mergesort")
     for i in range(n_keep):
@@ -986,7 +1045,6 @@ def move_vehicles(st, dy, step, now):
             raise RuntimeError("c2t core: a drivable's vehicle queue overflowed")
         ring[ring_offset[d] + wrap(ring_head[d] + n, cap)] = v
         ring_count[d] = n + 1
-    observe_signals(st, dy)
 
 
 @_jit
@@ -1038,9 +1096,15 @@ def simulate(st, dy, n_steps):
         now = step * dt
         emit_vehicles(st, dy, step, now)
         enter_vehicles(st, dy, now)
+        if st.lane_change:
+            plan_lane_changes(st, dy, now)
+            update_leaders(st, dy)  # as CityFlow does after planning the changes
         notify_crosses(st, dy)
         decide_speeds(st, dy)
         move_vehicles(st, dy, step, now)
+        if st.lane_change:
+            settle_lane_changes(st, dy, now)
+        observe_signals(st, dy)
         update_leaders(st, dy)
         tick_signals(st, dy)
         counters[C_STEP] = step + 1
@@ -1134,16 +1198,20 @@ def histogram_quantiles(hist, quantiles, bin_width, cap, out):
 
 @_jit
 def gather_vehicles(st, dy, out_vehicle, out_drivable):
-    """All running vehicles, drivable by drivable, front first. Returns how many were written."""
+    """All running vehicles, drivable by drivable, front first (lane-change shadows left out).
+    Returns how many were written."""
     ring = dy.ring
     ring_offset = st.ring_offset
     ring_capacity = st.ring_capacity
     ring_head = dy.ring_head
     ring_count = dy.ring_count
+    n_real = st.n_real
     j = 0
     for d in range(ring_count.shape[0]):
         for k in range(ring_count[d]):
-            out_vehicle[j] = ring[ring_offset[d] + wrap(ring_head[d] + k, ring_capacity[d])]
-            out_drivable[j] = d
-            j += 1
+            v = ring[ring_offset[d] + wrap(ring_head[d] + k, ring_capacity[d])]
+            if v < n_real:
+                out_vehicle[j] = v
+                out_drivable[j] = d
+                j += 1
     return j

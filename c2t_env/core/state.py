@@ -49,7 +49,12 @@ C_DILEMMA = 10  # vehicle-steps in which a vehicle could not stop for a red or y
 C_TTC_SAMPLES = 11  # closing follower-leader pairs counted into the TTC histogram
 C_MERGE_OVERLAPS = 12  # arrivals on a drivable that overlap its tail (merges, as CityFlow)
 C_YIELDS = 13  # vehicle-steps in which a vehicle gave way at a junction crossing
-N_COUNTERS = 16
+C_LANE_CHANGES = 14  # lane changes completed
+C_SHADOWS = 15  # lane-change shadows on the lanes now
+C_LC_ABORTS = 16  # lane changes abandoned (the vehicle or its shadow left its lane first)
+C_SHADOWS_MADE = 17  # shadows made so far (numbers the shadows' random priorities)
+C_LC_NO_SLOT = 18  # lane changes not started because the shadow pool was full
+N_COUNTERS = 20
 
 # Indices into Dynamic.totals (float64).
 T_TRAVEL_TIME_FINISHED = 0  # sum of finished trips' travel times (s)
@@ -81,6 +86,8 @@ Static = namedtuple(
         "yield_steps_all_red",  # int: steps of all-red after the yellow
         "turn_speed",  # float64: speed cap on turning lane links (m/s)
         "yield_distance",  # float64: a yielding vehicle stops this far before the crossing (m)
+        "lane_change",  # bool: vehicles change lanes (CityFlow's laneChange), core/lanechange.py
+        "lc_seed",  # int64: seed of the lane-change shadows' random priorities
         "harsh_brake",  # float64: harsh-brake threshold (m/s^2, negative)
         "stop_speed",  # float64: a vehicle slower than this is stopped/waiting (m/s)
         "ttc_bin_width",  # float64: width of a TTC histogram bin (s)
@@ -94,6 +101,8 @@ Static = namedtuple(
         "ring_capacity",
         # lanes: int32[n_lanes]
         "lane_index",
+        "lane_road_lanes",  # lanes on the lane's road
+        "lane_width",  # float64 (m)
         "lane_out_offsets",  # CSR: lane links starting on the lane (global lane link ids)
         "lane_out_links",
         # lane links: int32/bool[n_lanelinks]
@@ -131,7 +140,8 @@ Static = namedtuple(
         "veh_inv_max_speed",  # float64: 1 / maxSpeed
         "veh_priority",  # int64: distinct random priority, the last tie-break at a crossing
         "veh_visit_offset",  # int64[n_vehicles + 1]: CSR of each vehicle's route positions
-        "n_real",  # int: vehicles of the schedule (rows past it are lane-change shadows)
+        "n_real",  # int: vehicles of the schedule; rows past it are the lane-change shadow
+        # pool, each written (from its vehicle's row) when a shadow is made
     ],
 )
 
@@ -185,6 +195,21 @@ Dynamic = namedtuple(
         "veh_link_enter_step",  # int64: step of entering the current lane link (else NOT_ON_LINK)
         "veh_blocker",  # int32: vehicle it yielded to in the last step, or -1
         "veh_next_blocker",  # int32: scratch, the one it yields to in this step
+        # lane changing (core/lanechange.py): [n_vehicles + n_shadow_slots]
+        "veh_partner",  # int32: a changing vehicle's shadow, a shadow's vehicle, or -1
+        "veh_lc_target",  # int32: target lane of this step's signal or of the change, or -1
+        "veh_lc_from",  # int32: the lane a change started from
+        "veh_lc_dir",  # int8: +1 to the outer lane, -1 to the inner
+        "veh_lc_offset",  # float64: lateral offset of a change under way (m)
+        "veh_lc_signal",  # int8: made a lane-change signal this step
+        "veh_lc_recv",  # int32: the vehicle whose signal it received this step, or -1
+        "veh_lc_leader",  # int32: a signalling vehicle's target leader, or -1
+        "veh_lc_follower",  # int32: its target follower, or -1
+        "veh_lc_leader_gap",  # float64 (m)
+        "veh_lc_follower_gap",  # float64 (m)
+        "veh_lc_last_change",  # float64: time of its last completed change (s)
+        "shadow_free",  # int32[n_shadow_slots]: free shadow slots, a stack
+        "lc_buffer",  # int32[n_vehicles + n_shadow_slots]: scratch
         # LLMLight's view of each route position p of vehicle v, at visit_offset[v] + p: the time
         # it was last seen arriving on that road's lanes, if the road ends at a signal, and the
         # time it was seen gone (-1: not yet)

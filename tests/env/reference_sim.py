@@ -635,7 +635,7 @@ class ReferenceSim:
             if tail is not None:
                 v.leader, v.gap = tail, tail.dis - tail.length - v.dis
             else:
-                v.leader, v.gap = self._path_leader(v, lane)
+                self._set_path_leader(v, lane)
             self.counters["waiting"] -= 1
             self.counters["running"] += 1
 
@@ -683,7 +683,14 @@ class ReferenceSim:
                     u = q[k - 1]
                     v.leader, v.gap = u, u.dis - u.length - v.dis
                 else:
-                    v.leader, v.gap = self._path_leader(v, d)
+                    self._set_path_leader(v, d)
+
+    def _set_path_leader(self, v: Vehicle, d: int) -> None:
+        # CityFlow leaves the gap as it was when no leader is found (lane changes read it)
+        leader, gap = self._path_leader(v, d)
+        v.leader = leader
+        if leader is not None:
+            v.gap = gap
 
     def _notify_crosses(self) -> None:
         """Engine::threadNotifyCross."""
