@@ -25,7 +25,7 @@ from c2t_env.errors import C2TError, ConfigError
 EXIT_USAGE = 2
 
 #: Row groups of the metrics table, in display order.
-METRIC_GROUPS: tuple[str, ...] = ("efficiency", "LLMLight protocol", "safety", "signals", "run")
+METRIC_GROUPS: tuple[str, ...] = ("efficiency", "LLMLight metrics", "safety", "signals", "run")
 
 #: Every metric of ``network_metrics`` (plus the run's timing): (group, unit, one-line meaning).
 #: Metrics that ``network_metrics`` gains later and are missing here are shown under "other".
@@ -56,19 +56,22 @@ METRIC_INFO: dict[str, tuple[str, str, str]] = {
     "mean_speed": ("efficiency", "m/s", "mean speed over all running vehicle-steps"),
     "speed_variance": ("efficiency", "m²/s²", "speed variance over all running vehicle-steps"),
     "llm_att": (
-        "LLMLight protocol",
+        "LLMLight metrics",
         "s",
-        "time on the signals' incoming lanes per entered vehicle, unfinished ones to now",
+        "per vehicle, time from first arriving to last leaving each signal's incoming lanes, "
+        "summed; unfinished ones to now",
     ),
     "aql": (
-        "LLMLight protocol",
+        "LLMLight metrics",
         "veh",
-        "mean over decision points of waiting (< 0.1 m/s) vehicles on the signals' incoming lanes",
+        "mean over samples (decision points; llmlight: every 30 s) of waiting (< 0.1 m/s) "
+        "vehicles on the signals' incoming lanes",
     ),
     "awt": (
-        "LLMLight protocol",
+        "LLMLight metrics",
         "s",
-        "mean over decision points of those waiting vehicles' mean current waiting time",
+        "mean over samples of the waiting vehicles' mean current waiting time (on incoming "
+        "lanes; llmlight: all, restarting on a new drivable)",
     ),
     "ttc_p10": (
         "safety",
@@ -102,6 +105,7 @@ examples:
   c2t simulate --scenario jinan_1 --controller maxpressure --json jinan_mp.json
   c2t simulate --scenario hangzhou_1 --yellow 3 --all-red 0      # CityFlow's benchmark timing
   c2t simulate --scenario grid_4x4 --timing llmlight --phases 8 --seconds 1800
+  c2t simulate --scenario jinan_1 --controller maxpressure --protocol llmlight  # LLMLight Table 2
   c2t simulate --roadnet roadnet.json --flow flow.json --controller random --seed 3
   c2t scenarios
   c2t generate --scenario grid_3x4 --out scenarios/
@@ -136,7 +140,7 @@ def build_parser() -> argparse.ArgumentParser:
         help="run a signal controller on a scenario and print the network metrics",
         description=(
             "Run a classic signal controller on a scenario and print every network metric "
-            "(efficiency, LLMLight protocol, safety, signals) with its unit and meaning, the "
+            "(efficiency, LLMLight metrics, safety, signals) with its unit and meaning, the "
             "wall time of the simulation and its speed in vehicle-steps per second."
         ),
         epilog=(
@@ -203,6 +207,20 @@ def build_parser() -> argparse.ArgumentParser:
         help="phases a controller picks from: auto = the green phases (phases 1-4 in the "
         "datasets' 9-phase layout), 4 / 8 = the first four / eight greens, all = every phase; "
         "transition phases (all-red or right turns only) are not greens (default: %(default)s)",
+    )
+    sim.add_argument(
+        "--protocol",
+        choices=("default", "llmlight"),
+        default="default",
+        help="evaluation protocol: default = C2T's (the timing options above, AQL/AWT at the "
+        "decision points); llmlight = LLMLight's code exactly (30 s decisions with a 5 s yellow "
+        "inside, its FixedTime and queue MaxPressure, lane changing, its ATT/AQL/AWT); it fixes "
+        "the timing (default: %(default)s)",
+    )
+    sim.add_argument(
+        "--lane-change",
+        action="store_true",
+        help="vehicles change lanes (CityFlow's laneChange; on under --protocol llmlight)",
     )
     sim.add_argument("--json", metavar="OUT.json", help="also write the metrics and settings here")
     sim.add_argument(
@@ -376,29 +394,50 @@ def cmd_simulate(args: argparse.Namespace) -> int:
     """``c2t simulate``: run a controller and print (and optionally save) the metrics."""
     import json
     import time
+    from dataclasses import replace
     from pathlib import Path
 
     from tqdm import tqdm
 
-    from c2t_env.controllers import make_controller, run_controller
     from c2t_env.engine import Engine
-    from c2t_env.metrics import EpisodeRecorder, network_metrics
+    from c2t_env.metrics import network_metrics
+    from c2t_env.protocols import get_protocol, run_protocol
 
     if not (args.seconds >= 0 and math.isfinite(args.seconds)):
         raise ConfigError(f"--seconds must be a finite number >= 0, got {args.seconds}")
+    protocol = get_protocol(args.protocol)
     name = args.controller.lower()
-    controller = (
-        make_controller(name, seed=args.seed) if name == "random" else make_controller(name)
-    )
-    timing = _resolve_timing(args)
+    options = {"seed": args.seed} if name == "random" else {}
+    controller = protocol.controller(name, **options)
+    if protocol.name == "default":
+        timing = _resolve_timing(args)
+        protocol = replace(protocol, timing=timing)
+    else:
+        given = [opt for opt in ("green", "yellow", "all_red") if getattr(args, opt) is not None]
+        if given or args.timing != "paper":
+            flags = ", ".join(f"--{g.replace('_', '-')}" for g in given) or "--timing"
+            raise ConfigError(
+                f"--protocol {protocol.name} fixes the signal timing "
+                f"({protocol.timing.green:g}/{protocol.timing.yellow:g}/"
+                f"{protocol.timing.all_red:g} s); drop {flags}"
+            )
+        timing = protocol.timing
+    lane_change = args.lane_change or protocol.lane_change
     scenario = _resolve_scenario(args)
-    engine = Engine(scenario, seed=args.seed, timing=timing, dt=args.dt, phase_set=args.phases)
-    recorder = EpisodeRecorder(engine)
+    engine = Engine(
+        scenario,
+        seed=args.seed,
+        timing=timing,
+        dt=args.dt,
+        phase_set=args.phases,
+        lane_change=lane_change,
+    )
+    recorder = protocol.recorder(engine)
     # Compile (or load from numba's disk cache) the kernels the run needs before timing it, so
     # that wall_time_s is the simulation alone. Zero steps and a throwaway sample change nothing.
     start = time.perf_counter()
     engine.run_steps(0)
-    EpisodeRecorder(engine).sample()
+    protocol.recorder(engine).sample()
     compile_s = time.perf_counter() - start
 
     show_bar = not args.quiet and sys.stderr.isatty()
@@ -412,9 +451,7 @@ def cmd_simulate(args: argparse.Namespace) -> int:
         bar_format="{l_bar}{bar}| {n:.0f}/{total:.0f} s [{elapsed}<{remaining}]",
     ) as bar:
         start = time.perf_counter()
-        run_controller(
-            engine, controller, args.seconds, on_decision=recorder.sample, progress=bar.update
-        )
+        run_protocol(engine, controller, protocol, args.seconds, recorder, progress=bar.update)
         wall = time.perf_counter() - start
 
     metrics = {key: _plain(value) for key, value in network_metrics(engine, recorder).items()}
@@ -436,6 +473,8 @@ def cmd_simulate(args: argparse.Namespace) -> int:
             "all_red": timing.all_red,
         },
         "phases": args.phases,
+        "protocol": protocol.name,
+        "lane_change": lane_change,
         "seconds": args.seconds,
         "signals": engine.n_signals,
         "compile_s": compile_s,
@@ -444,7 +483,8 @@ def cmd_simulate(args: argparse.Namespace) -> int:
     caption = (
         f"{engine.n_signals} signals, dt {engine.dt:g} s, seed {args.seed}, green "
         f"{timing.green:g} s, yellow {timing.yellow:g} s, all-red {timing.all_red:g} s, "
-        f"phases {args.phases}; wall {wall:.2f} s"
+        f"phases {args.phases}, protocol {protocol.name}"
+        f"{', lane changing' if lane_change else ''}; wall {wall:.2f} s"
     )
     title = f"{scenario.name} · {controller.name} · {args.seconds:g} s"
     _console().print(metrics_table(metrics, title, caption))

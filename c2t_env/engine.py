@@ -602,8 +602,9 @@ class Engine:
                 else:
                     new[: len(old)] = old
                 fields[name] = new
-            elif name in ("move_vehicle", "move_key", "lc_buffer", "shadow_free"):
-                fields[name] = new if name != "shadow_free" else old
+            elif name in ("move_vehicle", "move_key", "lc_buffer"):  # scratch, kept as it was
+                new[: len(old)] = old
+                fields[name] = new
             else:
                 fields[name] = old
         for name in _VEHICLE_REFERENCES:

@@ -15,6 +15,10 @@ Decisions (``decision=``):
 * ``"fixed"``: every agent acts every ``delta_time`` seconds; a change's yellow and all-red are
   taken out of the new phase's green.
 
+Protocols (``protocol=``, :mod:`c2t_env.protocols`): ``"default"``, or ``"llmlight"``, LLMLight's
+evaluation code: 30 s fixed decisions with the 5 s yellow inside, lane changing, and its AQL/AWT
+sampled after every step (``episode_metrics()`` then gives LLMLight's ATT, AQL and AWT).
+
 Actions (``action_mode=``): ``"phase"`` (default, ``Discrete(n_green_phases)``: the phase to run)
 or ``"keep_switch"`` (``Discrete(2)``: 0 keeps the phase, 1 switches to the next one in order).
 
@@ -51,6 +55,7 @@ from c2t_env.metrics import (
     network_metrics,
 )
 from c2t_env.observations import make_observation
+from c2t_env.protocols import get_protocol
 from c2t_env.rewards import make_reward
 from c2t_env.scenarios import get_scenario
 from c2t_env.scenarios.network import Scenario
@@ -91,6 +96,9 @@ class TrafficParallelEnv(ParallelEnv, EzPickle):
         action_mode: ``phase`` or ``keep_switch``.
         decision: ``phase_switch`` or ``fixed`` (see the module docstring).
         phase_set: Green phases (see :class:`~c2t_env.engine.Engine`).
+        protocol: ``default`` or ``llmlight`` (see the module docstring); ``llmlight`` fixes the
+            timing (30/5/0 s) and the decisions (``fixed``), and turns lane changing on.
+        lane_change: Vehicles change lanes (default: the protocol's, off for ``default``).
         render_mode: ``None``, ``rgb_array`` or ``human``.
         seed: Default seed used by ``reset()`` when it is given none.
     """
@@ -116,8 +124,10 @@ class TrafficParallelEnv(ParallelEnv, EzPickle):
         reward: Any = "pressure",
         reward_kwargs: dict | None = None,
         action_mode: str = "phase",
-        decision: str = "phase_switch",
+        decision: str | None = None,
         phase_set: str = "auto",
+        protocol: str = "default",
+        lane_change: bool | None = None,
         render_mode: str | None = None,
         seed: int | None = None,
     ) -> None:
@@ -136,9 +146,17 @@ class TrafficParallelEnv(ParallelEnv, EzPickle):
             action_mode=action_mode,
             decision=decision,
             phase_set=phase_set,
+            protocol=protocol,
+            lane_change=lane_change,
             render_mode=render_mode,
             seed=seed,
         )
+        self.protocol = get_protocol(protocol)
+        if self.protocol.name == "llmlight":
+            decision, delta_time, yellow, all_red = _llmlight_options(
+                self.protocol, decision, delta_time, yellow, all_red, timing
+            )
+        decision = decision or "phase_switch"
         if action_mode not in ("phase", "keep_switch"):
             raise ConfigError(f"action_mode must be 'phase' or 'keep_switch', got {action_mode!r}")
         if decision not in ("phase_switch", "fixed"):
@@ -161,6 +179,7 @@ class TrafficParallelEnv(ParallelEnv, EzPickle):
                 f"({self.timing.change_time} s)"
             )
         self.scenario = scenario if isinstance(scenario, Scenario) else get_scenario(scenario)
+        self.lane_change = self.protocol.lane_change if lane_change is None else bool(lane_change)
         self.engine = Engine(
             self.scenario,
             dt=dt,
@@ -168,6 +187,7 @@ class TrafficParallelEnv(ParallelEnv, EzPickle):
             timing=self.timing,
             phase_set=phase_set,
             horizon=horizon,
+            lane_change=self.lane_change,
         )
         self.horizon = float(horizon)
         self.action_mode = action_mode
@@ -237,8 +257,11 @@ class TrafficParallelEnv(ParallelEnv, EzPickle):
         self._acting[:] = True
         self.engine.begin_interval()
         self._records = intersection_records(self.engine, self.layout)
-        self._recorder = EpisodeRecorder(self.engine, self.layout)
-        self._recorder.sample(self.engine)
+        self._recorder = EpisodeRecorder(
+            self.engine, self.layout, wait_scope=self.protocol.wait_scope
+        )
+        if not self.protocol.sample_every_interval:  # the default samples the decision at t=0
+            self._recorder.sample(self.engine)
         self._obs = self._observe(self.engine)
         zeros = np.zeros(len(self.possible_agents))
         return self._obs_dict(), self._info_dict(zeros)
@@ -389,6 +412,28 @@ class TrafficParallelEnv(ParallelEnv, EzPickle):
 
     def __repr__(self) -> str:
         return f"TrafficParallelEnv({self.scenario.name!r}, agents={len(self.possible_agents)})"
+
+
+def _llmlight_options(protocol, decision, delta_time, yellow, all_red, timing):
+    """The env options LLMLight's protocol fixes, or a ConfigError naming the one in the way."""
+    t = protocol.timing
+    clashes = [
+        f"{name}={value!r}"
+        for name, value, ok in (
+            ("decision", decision, decision in (None, "fixed")),
+            ("delta_time", delta_time, float(delta_time) == t.green),
+            ("yellow", yellow, yellow is None or float(yellow) == t.yellow),
+            ("all_red", all_red, all_red is None or float(all_red) == t.all_red),
+            ("timing", timing, timing in ("paper", "llmlight")),
+        )
+        if not ok
+    ]
+    if clashes:
+        raise ConfigError(
+            f"protocol='llmlight' fixes decision='fixed', delta_time={t.green:g}, yellow="
+            f"{t.yellow:g}, all_red={t.all_red:g}; got {', '.join(clashes)}"
+        )
+    return "fixed", t.green, t.yellow, t.all_red
 
 
 def parallel_env(scenario: Any = "grid_3x4", **options: Any) -> TrafficParallelEnv:

@@ -27,6 +27,7 @@ from __future__ import annotations
 
 import ctypes
 import json
+import math
 import os
 import shutil
 import subprocess
@@ -427,3 +428,189 @@ def compare(
         _run(ours, controller, seconds, snapshot_times),
         _run(theirs, controller, seconds, snapshot_times),
     )
+
+
+#: LLMLight Table 2 (arXiv 2312.16044 v5), ATT s / AQL veh / AWT s (``REFERENCE.md`` section 4).
+LLMLIGHT_TABLE2: dict[tuple[str, str], tuple[float, float, float]] = {
+    ("jinan_1", "fixedtime"): (481.79, 491.03, 70.99),
+    ("jinan_2", "fixedtime"): (441.19, 294.14, 66.72),
+    ("hangzhou_1", "fixedtime"): (616.02, 301.33, 73.99),
+    ("hangzhou_2", "fixedtime"): (486.72, 425.15, 72.80),
+    ("jinan_1", "maxpressure"): (281.58, 170.71, 44.53),
+    ("jinan_2", "maxpressure"): (273.20, 106.58, 38.25),
+    ("hangzhou_1", "maxpressure"): (325.33, 68.99, 49.60),
+    ("hangzhou_2", "maxpressure"): (347.74, 215.53, 70.58),
+}
+
+
+def llmlight_cityflow(
+    scenario: str,
+    controller: str,
+    *,
+    seed: int = 0,
+    lane_change: bool = True,
+    seconds: float = 3600.0,
+) -> dict[str, float]:
+    """LLMLight's evaluation replayed on CityFlow: its env loop, agents and metric code.
+
+    A plain transcription of what usail-hkust/LLMTSCS does (``utils/cityflow_env.py``:
+    ``CityFlowEnv.step``, ``_inner_step``, ``Intersection.set_signal`` and
+    ``update_current_measurements``; ``models/fixedtime_agent.py``, ``models/maxpressure_agent.py``;
+    the metrics of ``utils/oneline.py``), driving a ``cityflow.Engine`` from Python, for the
+    datasets' layout (phase 0 the yellow, phases 1-4 the greens). It is the reference that
+    :mod:`c2t_env.protocols`' ``llmlight`` protocol is tested against.
+
+    Args:
+        scenario: A dataset (or built-in) name.
+        controller: ``fixedtime`` or ``maxpressure``.
+        seed: CityFlow's seed (LLMLight draws one in 0..99 per run).
+        lane_change: CityFlow's ``laneChange`` (LLMLight: on).
+        seconds: Simulated seconds, a multiple of 30.
+
+    Returns:
+        ``{"llm_att", "aql", "awt"}``.
+
+    Raises:
+        OracleUnavailableError: If CityFlow is not installed.
+        ConfigError: For another controller or a layout without phases 0-4.
+    """
+    from c2t_env.layout import SignalLayout
+    from c2t_env.scenarios import get_scenario
+
+    cityflow = import_cityflow()
+    if controller not in ("fixedtime", "maxpressure"):
+        raise ConfigError(f"llmlight_cityflow replays fixedtime or maxpressure, not {controller!r}")
+    ours = Engine(get_scenario(scenario), phase_set="4", horizon=seconds)
+    net = ours.network
+    layout = SignalLayout.build(net, ours.signal_intersections)
+    lane_ids = [net.lane_id(lane) for lane in range(net.n_lanes)]
+    signals = list(ours.signal_ids)
+    n = len(signals)
+    entering = []
+    moves = []  # per signal, per phase 1-4: its movements beside phase 0's (the right turns)
+    for s in range(n):
+        lo = layout.approach_lane_offsets[4 * s]
+        hi = layout.approach_lane_offsets[4 * s + 4]
+        entering.append([lane_ids[x] for x in layout.approach_lanes[lo:hi]])
+        first = net.intersection_phase_offsets[ours.signal_intersections[s]]
+
+        def links(p, first=first):
+            a, b = net.phase_roadlink_offsets[first + p], net.phase_roadlink_offsets[first + p + 1]
+            return set(net.phase_roadlinks[a:b].tolist())
+
+        moves.append([sorted(links(p) - links(0)) for p in (1, 2, 3, 4)])
+    lanes_in = {
+        rl: [lane_ids[x] for x in layout.roadlink_in_lanes[a:b]]
+        for rl, (a, b) in enumerate(
+            zip(layout.roadlink_in_offsets[:-1], layout.roadlink_in_offsets[1:], strict=True)
+        )
+    }
+    lanes_out = {
+        rl: [lane_ids[x] for x in layout.roadlink_out_lanes[a:b]]
+        for rl, (a, b) in enumerate(
+            zip(layout.roadlink_out_offsets[:-1], layout.roadlink_out_offsets[1:], strict=True)
+        )
+    }
+    work = tempfile.mkdtemp(prefix="c2t-llmlight-")
+    roadnet, flow = scenario_files(ours, work)
+    config = {
+        "interval": 1.0,
+        "seed": int(seed),
+        "laneChange": bool(lane_change),
+        "dir": "",
+        "roadnetFile": str(roadnet),
+        "flowFile": str(flow),
+        "rlTrafficLight": True,
+        "saveReplay": False,
+    }
+    Path(work, "config.json").write_text(json.dumps(config))
+    eng = cityflow.Engine(str(Path(work, "config.json")), thread_num=1)
+    ctypes.pythonapi.Py_IncRef(ctypes.py_object(eng))
+
+    phase = [1] * n  # Intersection.current_phase_index (-1 during the yellow)
+    previous = [1] * n
+    duration = [-1] * n
+    in_yellow = [False] * n
+    next_phase = [1] * n
+    for sig in signals:
+        eng.set_tl_phase(sig, 1)
+    arrive_leave: list[dict[str, list[float]]] = [{} for _ in range(n)]
+    present: list[set[str]] = [set() for _ in range(n)]
+    waiting: dict[str, list] = {}
+
+    def measure() -> None:  # Intersection.update_current_measurements
+        lane_vehicles = eng.get_lane_vehicles()
+        now = eng.get_current_time()
+        for s in range(n):
+            duration[s] = duration[s] + 1 if phase[s] == previous[s] else 1
+            now_in = {v for lane in entering[s] for v in lane_vehicles[lane]}
+            arrived = now_in - present[s]
+            left = arrived if not present[s] else present[s] - now_in
+            for v in arrived:
+                arrive_leave[s].setdefault(v, [now, math.nan])
+            for v in left:
+                arrive_leave[s][v][1] = now
+            present[s] = now_in
+
+    measure()
+    action = [0] * n
+    queues, waits = [], []
+    for _ in range(round(seconds / 30)):
+        counts = eng.get_lane_waiting_vehicle_count()
+        for s in range(n):
+            if phase[s] == -1:
+                continue  # an agent in the yellow repeats its action
+            if controller == "fixedtime":
+                current = phase[s] - 1
+                action[s] = (current + 1) % 4 if duration[s] >= 30 else current
+            else:
+                pressure = [
+                    sum(
+                        sum(counts[x] for x in lanes_in[rl])
+                        - len(lanes_in[rl]) * sum(counts[x] for x in lanes_out[rl])
+                        for rl in phase_moves
+                    )
+                    for phase_moves in moves[s]
+                ]
+                action[s] = int(np.argmax(pressure))
+        for _ in range(30):
+            previous[:] = phase
+            for s in range(n):
+                if in_yellow[s]:
+                    if duration[s] >= 5:
+                        phase[s] = next_phase[s]
+                        eng.set_tl_phase(signals[s], phase[s])
+                        in_yellow[s] = False
+                else:
+                    next_phase[s] = action[s] + 1
+                    if phase[s] != next_phase[s]:
+                        eng.set_tl_phase(signals[s], 0)
+                        phase[s] = -1
+                        in_yellow[s] = True
+            eng.next_step()
+            speeds = eng.get_vehicle_speed()
+            on_lane = {v: lane for lane, vs in eng.get_lane_vehicles().items() for v in vs}
+            for v in eng.get_vehicles(include_waiting=False):
+                where = on_lane.get(v, "lane link")  # a waiting vehicle cannot skip a drivable
+                if speeds[v] < 0.1:
+                    if v not in waiting or waiting[v][1] != where:
+                        waiting[v] = [1.0, where]
+                    else:
+                        waiting[v][0] += 1.0
+                else:
+                    waiting.pop(v, None)
+            measure()
+        counts = eng.get_lane_waiting_vehicle_count()
+        queues.append(sum(counts[x] for lanes in entering for x in lanes))
+        waits.append(float(np.mean([w[0] for w in waiting.values()])) if waiting else 0.0)
+    travel: dict[str, float] = {}
+    for visits in arrive_leave:
+        for v, (enter, leave) in visits.items():
+            if "shadow" in v:
+                continue
+            travel[v] = travel.get(v, 0.0) + (seconds if math.isnan(leave) else leave) - enter
+    return {
+        "llm_att": float(np.mean(list(travel.values()))) if travel else 0.0,
+        "aql": float(np.mean(queues)),
+        "awt": float(np.mean(waits)),
+    }

@@ -36,6 +36,10 @@ class EnvConfig:
         "pressure"  # external reward r_ext: pressure, queue, waiting, delay, pressure_delay
     )
     action_mode: str = "phase"  # phase (choose the green phase) or keep_switch
+    # evaluation protocol: default, or llmlight (LLMLight's code: 30 s decisions with the 5 s
+    # yellow inside, lane changing, its ATT/AQL/AWT and its FixedTime/MaxPressure baselines)
+    protocol: str = "default"
+    lane_change: bool | None = None  # vehicles change lanes; null: the protocol's (llmlight: on)
 
 
 @dataclass

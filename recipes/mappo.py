@@ -67,6 +67,8 @@ def make_parallel_env(env_cfg: EnvConfig | DictConfig, *, seed: int, scenario: s
         observation=env_cfg.observation,
         reward=env_cfg.reward,
         action_mode=env_cfg.action_mode,
+        protocol=env_cfg.protocol,
+        lane_change=env_cfg.lane_change,
         seed=seed,
     )
 
@@ -256,14 +258,15 @@ def evaluate_policy(policy, cfg: DictConfig, seeds, scenario: str | None = None)
 
 
 def evaluate_controller(name: str, cfg: DictConfig, seeds, scenario: str | None = None) -> dict:
-    """FixedTime / MaxPressure through the same env protocol as the policy."""
-    from c2t_env.controllers import make_controller
+    """FixedTime / MaxPressure through the same env protocol as the policy (under the
+    ``llmlight`` protocol, LLMLight's variants of them)."""
+    from c2t_env.protocols import get_protocol
 
     runs = []
     for seed in seeds:
         env = make_parallel_env(cfg.env, seed=seed, scenario=scenario)
         env.reset(seed=seed)
-        controller = make_controller(name)
+        controller = get_protocol(cfg.env.protocol).controller(name)
         controller.reset(env.engine)
         agents = env.possible_agents
         while env.agents:

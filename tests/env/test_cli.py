@@ -59,7 +59,7 @@ def test_simulate_prints_every_metric(capsys: pytest.CaptureFixture[str]) -> Non
     out = capsys.readouterr().out
     for name in [*_metric_names(), "wall_time_s", "vehicle_steps_per_s"]:
         assert name in out, name
-    for group in ("efficiency", "LLMLight protocol", "safety", "signals"):
+    for group in ("efficiency", "LLMLight metrics", "safety", "signals"):
         assert group in out
     assert "maxpressure" in out
 
