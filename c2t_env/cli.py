@@ -222,6 +222,12 @@ def build_parser() -> argparse.ArgumentParser:
         action="store_true",
         help="vehicles change lanes (CityFlow's laneChange; on under --protocol llmlight)",
     )
+    sim.add_argument(
+        "--no-yield",
+        action="store_true",
+        help="vehicles do not give way at junction crossings (CityFlow's Cross switched off, to "
+        "measure what yielding changes)",
+    )
     sim.add_argument("--json", metavar="OUT.json", help="also write the metrics and settings here")
     sim.add_argument(
         "--quiet",
@@ -431,6 +437,7 @@ def cmd_simulate(args: argparse.Namespace) -> int:
         dt=args.dt,
         phase_set=args.phases,
         lane_change=lane_change,
+        crossing_yield=not args.no_yield,
     )
     recorder = protocol.recorder(engine)
     # Compile (or load from numba's disk cache) the kernels the run needs before timing it, so
@@ -475,6 +482,7 @@ def cmd_simulate(args: argparse.Namespace) -> int:
         "phases": args.phases,
         "protocol": protocol.name,
         "lane_change": lane_change,
+        "crossing_yield": not args.no_yield,
         "seconds": args.seconds,
         "signals": engine.n_signals,
         "compile_s": compile_s,

@@ -199,6 +199,9 @@ class Engine:
         harsh_brake: Acceleration (m/s^2, negative) below which braking counts as harsh.
         lane_change: Vehicles change lanes, CityFlow's ``laneChange: true``
             (:mod:`c2t_env.core.lanechange`); off by default, as in CityFlow.
+        crossing_yield: Vehicles give way where lane links cross or merge inside a junction, as
+            in CityFlow (default). False lets them drive through each other: what a CityFlow
+            build without ``Cross::canPass`` does, for measuring what yielding changes.
 
     Raises:
         ConfigError: For an invalid option.
@@ -216,6 +219,7 @@ class Engine:
         turn_speed: float = TURN_SPEED,
         harsh_brake: float = HARSH_BRAKE,
         lane_change: bool = False,
+        crossing_yield: bool = True,
     ) -> None:
         if not isinstance(scenario, Scenario):
             raise ConfigError(f"Engine needs a Scenario, got {type(scenario).__name__}")
@@ -237,6 +241,7 @@ class Engine:
         self.harsh_brake = float(harsh_brake)
         self._seed = int(seed)
         self.lane_change = bool(lane_change)
+        self.crossing_yield = bool(crossing_yield)
         for name, value in (("yellow", self.timing.yellow), ("all_red", self.timing.all_red)):
             steps = value / self.dt
             if abs(steps - round(steps)) > 1e-9:
@@ -258,6 +263,7 @@ class Engine:
 
     def _build_layout(self) -> None:
         net = self.network
+        self.crosses = build_crosses(net)  # first: it checks the lane-link geometry
         n_lanes = net.n_lanes
         n_links = net.n_lanelinks
         n_drv = n_lanes + n_links
@@ -307,7 +313,6 @@ class Engine:
         ring_offset = np.concatenate([[0], np.cumsum(capacity)[:-1]]).astype(np.int32)
         self._ring_size = int(capacity.sum())
 
-        self.crosses = build_crosses(net)
         link_type = net.roadlink_type[net.lanelink_roadlink]
         priority = np.select(
             [link_type == GO_STRAIGHT, link_type == TURN_LEFT, link_type == TURN_RIGHT], [0, 1, 2]
@@ -506,6 +511,7 @@ class Engine:
             veh_visit_offset=visit_offset,
             n_real=n_real,
             lane_change=self.lane_change,
+            crossing_yield=self.crossing_yield,
             lc_seed=self._seed,
         )
         if hasattr(self, "_dyn") and n_old:

@@ -491,6 +491,8 @@ def notify_crosses(st, dy):
     notify_veh = dy.cross_notify_veh
     notify_dist = dy.cross_notify_dist
     notify_veh[:] = -1
+    if not st.crossing_yield:
+        return
     for link in range(link_start.shape[0]):
         lo = cross_off[link]
         r = cross_off[link + 1] - 1
@@ -584,6 +586,7 @@ def decide_speeds(st, dy):
     notify_dist = dy.cross_notify_dist
     light = dy.roadlink_light
     lane_change = st.lane_change
+    crossing_yield = st.crossing_yield
     n_real = st.n_real
     veh_route = st.veh_route
     route_offsets = st.route_offsets
@@ -729,7 +732,7 @@ def decide_speeds(st, dy):
                 if link_turn[link]:
                     vn = min(vn, turn_speed)
             target = turn_speed if link_turn[link] else vmax
-            for j in range(cross_off[link], cross_off[link + 1]):
+            for j in range(cross_off[link], cross_off[link + 1] if crossing_yield else 0):
                 c = link_cross[j]
                 slot = link_slot[j]
                 on_link = cross_dist[c, slot]

@@ -86,6 +86,7 @@ Static = namedtuple(
         "yield_steps_all_red",  # int: steps of all-red after the yellow
         "turn_speed",  # float64: speed cap on turning lane links (m/s)
         "yield_distance",  # float64: a yielding vehicle stops this far before the crossing (m)
+        "crossing_yield",  # bool: vehicles give way at junction crossings (CityFlow's Cross)
         "lane_change",  # bool: vehicles change lanes (CityFlow's laneChange), core/lanechange.py
         "lc_seed",  # int64: seed of the lane-change shadows' random priorities
         "harsh_brake",  # float64: harsh-brake threshold (m/s^2, negative)

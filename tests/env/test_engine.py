@@ -10,6 +10,8 @@ from __future__ import annotations
 import json
 import math
 import os
+import subprocess
+import sys
 from pathlib import Path
 
 import numpy as np
@@ -496,3 +498,72 @@ def test_jinan_1_under_maxpressure_matches_cityflow(data_dir):
     for d in range(engine.n_drivables):
         dis = engine.state.veh_dis[ring_vehicles(engine, d)]
         assert np.all(np.diff(dis) < 0)
+
+
+# ----------------------------------------------------------------------------- crossings
+def test_vehicles_give_way_at_crossings_unless_told_not_to():
+    scenario = grid_scenario(2, 2, block_ew=200, block_ns=200, rate=1200, seed=2, duration=600)
+    runs = {}
+    for crossing_yield in (True, False):
+        engine = Engine(
+            scenario, timing=SignalTiming(30, 3, 0), horizon=600, crossing_yield=crossing_yield
+        )
+        run_controller(engine, FixedTimeController(), 600)
+        runs[crossing_yield] = (engine.state.counters[C_YIELDS], engine.average_travel_time())
+    assert runs[True][0] > 100 and runs[False][0] == 0
+    assert runs[True][1] > runs[False][1]  # giving way costs time
+
+
+def test_the_crossings_of_the_datasets_layout():
+    engine = Engine(grid_scenario(1, 1, rate=100, duration=10), horizon=10)
+    table = engine.crosses
+    # 36 lane links: 36 merges into the 12 exit lanes, 36 diverges out of the 12 approach lanes,
+    # and 180 true crossings (as CityFlow's initCrosses finds on the datasets' junctions)
+    start, end = engine.network.lanelink_start_lane, engine.network.lanelink_end_lane
+    a, b = table.links[:, 0], table.links[:, 1]
+    merges = end[a] == end[b]
+    diverges = start[a] == start[b]
+    assert (merges.sum(), diverges.sum(), (~merges & ~diverges).sum()) == (36, 36, 180)
+    # each link's crosses in order of distance from its start
+    for link in range(engine.network.n_lanelinks):
+        lo, hi = table.link_offsets[link], table.link_offsets[link + 1]
+        dist = table.distance[table.link_cross[lo:hi], table.link_slot[lo:hi]]
+        assert np.all(np.diff(dist) >= 0)
+
+
+@pytest.mark.parametrize(
+    ("points", "expected"),
+    [
+        ([{"x": 0.0, "y": 0.0}], "at least 2 points"),
+        ([{"x": 1.0, "y": 2.0}, {"x": 1.0, "y": 2.0}], "finite positive length"),
+        ([{"x": 0.0, "y": 0.0}, {"x": 1e200, "y": 0.0}], "finite positive length"),
+    ],
+)
+def test_lane_link_geometry_that_cannot_give_crossings_is_an_error(tmp_path, points, expected):
+    roadnet = grid_roadnet(1, 1)
+    k = next(i for i, inter in enumerate(roadnet["intersections"]) if not inter["virtual"])
+    roadnet["intersections"][k]["roadLinks"][2]["laneLinks"][1]["points"] = points
+    (tmp_path / "roadnet.json").write_text(json.dumps(roadnet))
+    (tmp_path / "flow.json").write_text("[]")
+    done = subprocess.run(
+        [
+            sys.executable,
+            "-m",
+            "c2t_env",
+            "simulate",
+            "--roadnet",
+            str(tmp_path / "roadnet.json"),
+            "--flow",
+            str(tmp_path / "flow.json"),
+            "--seconds",
+            "10",
+            "--quiet",
+        ],
+        capture_output=True,
+        text=True,
+        check=False,
+    )
+    assert done.returncode == 2
+    assert done.stderr.startswith("error: ") and "Traceback" not in done.stderr
+    assert f"intersections[{k}].roadLinks[2].laneLinks[1].points" in done.stderr
+    assert expected in done.stderr
