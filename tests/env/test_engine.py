@@ -567,3 +567,40 @@ def test_lane_link_geometry_that_cannot_give_crossings_is_an_error(tmp_path, poi
     assert done.stderr.startswith("error: ") and "Traceback" not in done.stderr
     assert f"intersections[{k}].roadLinks[2].laneLinks[1].points" in done.stderr
     assert expected in done.stderr
+
+
+def test_a_phase_set_the_layout_cannot_give_is_an_error_naming_the_intersection(tmp_path):
+    roadnet = grid_roadnet(1, 1)
+    k = next(i for i, inter in enumerate(roadnet["intersections"]) if not inter["virtual"])
+    nine = roadnet["intersections"][k]["trafficLight"]["lightphases"]
+    all_red = {"time": 2, "availableRoadLinks": []}
+    roadnet["intersections"][k]["trafficLight"]["lightphases"] = [
+        p for g in nine[1:5] for p in (g, all_red)
+    ]
+    (tmp_path / "roadnet.json").write_text(json.dumps(roadnet))
+    (tmp_path / "flow.json").write_text("[]")
+    done = subprocess.run(
+        [
+            sys.executable,
+            "-m",
+            "c2t_env",
+            "simulate",
+            "--roadnet",
+            str(tmp_path / "roadnet.json"),
+            "--flow",
+            str(tmp_path / "flow.json"),
+            "--seconds",
+            "10",
+            "--phases",
+            "8",
+            "--quiet",
+        ],
+        capture_output=True,
+        text=True,
+        check=False,
+    )
+    assert done.returncode == 2 and done.stderr.startswith("error: ")
+    assert "phase_set='8' needs 8 green phases, but intersection intersection_1_1 has 4" in (
+        done.stderr
+    )
+    assert "transition phase(s) [1, 3, 5, 7] (all-red or right turns only)" in done.stderr
