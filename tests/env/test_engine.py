@@ -531,6 +531,16 @@ def test_the_crossings_of_the_datasets_layout():
         assert np.all(np.diff(dist) >= 0)
 
 
+def _simulate_roadnet(tmp_path: Path, roadnet: dict, *options: str):
+    """``c2t simulate`` for 10 s on ``roadnet`` without demand, in a subprocess."""
+    (tmp_path / "roadnet.json").write_text(json.dumps(roadnet))
+    (tmp_path / "flow.json").write_text("[]")
+    command = [sys.executable, "-m", "c2t_env", "simulate", "--roadnet"]
+    command += [str(tmp_path / "roadnet.json"), "--flow", str(tmp_path / "flow.json")]
+    command += ["--seconds", "10", "--quiet", *options]
+    return subprocess.run(command, capture_output=True, text=True, check=False)
+
+
 @pytest.mark.parametrize(
     ("points", "expected"),
     [
@@ -543,26 +553,7 @@ def test_lane_link_geometry_that_cannot_give_crossings_is_an_error(tmp_path, poi
     roadnet = grid_roadnet(1, 1)
     k = next(i for i, inter in enumerate(roadnet["intersections"]) if not inter["virtual"])
     roadnet["intersections"][k]["roadLinks"][2]["laneLinks"][1]["points"] = points
-    (tmp_path / "roadnet.json").write_text(json.dumps(roadnet))
-    (tmp_path / "flow.json").write_text("[]")
-    done = subprocess.run(
-        [
-            sys.executable,
-            "-m",
-            "c2t_env",
-            "simulate",
-            "--roadnet",
-            str(tmp_path / "roadnet.json"),
-            "--flow",
-            str(tmp_path / "flow.json"),
-            "--seconds",
-            "10",
-            "--quiet",
-        ],
-        capture_output=True,
-        text=True,
-        check=False,
-    )
+    done = _simulate_roadnet(tmp_path, roadnet)
     assert done.returncode == 2
     assert done.stderr.startswith("error: ") and "Traceback" not in done.stderr
     assert f"intersections[{k}].roadLinks[2].laneLinks[1].points" in done.stderr
@@ -577,28 +568,7 @@ def test_a_phase_set_the_layout_cannot_give_is_an_error_naming_the_intersection(
     roadnet["intersections"][k]["trafficLight"]["lightphases"] = [
         p for g in nine[1:5] for p in (g, all_red)
     ]
-    (tmp_path / "roadnet.json").write_text(json.dumps(roadnet))
-    (tmp_path / "flow.json").write_text("[]")
-    done = subprocess.run(
-        [
-            sys.executable,
-            "-m",
-            "c2t_env",
-            "simulate",
-            "--roadnet",
-            str(tmp_path / "roadnet.json"),
-            "--flow",
-            str(tmp_path / "flow.json"),
-            "--seconds",
-            "10",
-            "--phases",
-            "8",
-            "--quiet",
-        ],
-        capture_output=True,
-        text=True,
-        check=False,
-    )
+    done = _simulate_roadnet(tmp_path, roadnet, "--phases", "8")
     assert done.returncode == 2 and done.stderr.startswith("error: ")
     assert "phase_set='8' needs 8 green phases, but intersection intersection_1_1 has 4" in (
         done.stderr

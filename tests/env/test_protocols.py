@@ -129,26 +129,23 @@ def test_protocol_errors_say_what_is_wrong():
         MaxPressureController(counts="queue")
 
 
+def _simulate(*args: str) -> subprocess.CompletedProcess:
+    """``c2t simulate ARGS`` in a subprocess (``python -m c2t_env``)."""
+    command = [sys.executable, "-m", "c2t_env", "simulate", *args]
+    return subprocess.run(command, capture_output=True, text=True, check=False)
+
+
 def test_the_cli_refuses_timing_options_under_the_llmlight_protocol():
-    done = subprocess.run(
-        [
-            sys.executable,
-            "-m",
-            "c2t_env",
-            "simulate",
-            "--scenario",
-            "grid_3x4",
-            "--seconds",
-            "60",
-            "--protocol",
-            "llmlight",
-            "--yellow",
-            "3",
-            "--quiet",
-        ],
-        capture_output=True,
-        text=True,
-        check=False,
+    done = _simulate(
+        "--scenario",
+        "grid_3x4",
+        "--seconds",
+        "60",
+        "--protocol",
+        "llmlight",
+        "--yellow",
+        "3",
+        "--quiet",
     )
     assert done.returncode == 2
     assert "error: --protocol llmlight fixes the signal timing (30/5/0 s); drop --yellow" in (
@@ -161,25 +158,16 @@ def test_the_cli_refuses_timing_options_under_the_llmlight_protocol():
 @pytest.mark.parametrize("flow", ["jinan_1", "hangzhou_1"])
 def test_c2t_simulate_gives_llmlights_table_2(data_dir, tmp_path, flow, controller):
     out = tmp_path / "out.json"
-    done = subprocess.run(
-        [
-            sys.executable,
-            "-m",
-            "c2t_env",
-            "simulate",
-            "--scenario",
-            flow,
-            "--controller",
-            controller,
-            "--protocol",
-            "llmlight",
-            "--json",
-            str(out),
-            "--quiet",
-        ],
-        capture_output=True,
-        text=True,
-        check=False,
+    done = _simulate(
+        "--scenario",
+        flow,
+        "--controller",
+        controller,
+        "--protocol",
+        "llmlight",
+        "--json",
+        str(out),
+        "--quiet",
     )
     assert done.returncode == 0, done.stderr
     doc = json.loads(out.read_text())
