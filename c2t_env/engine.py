@@ -15,6 +15,7 @@ Example:
 
 from __future__ import annotations
 
+import copy
 from dataclasses import dataclass
 
 import numpy as np
@@ -655,12 +656,30 @@ class Engine:
 
     def run_steps(self, n_steps: int) -> None:
         """Advance the simulation by ``n_steps`` steps of ``dt``."""
+        self.ensure_horizon(n_steps)
+        kernels.simulate(self._static, self._dyn, n_steps)
+
+    def ensure_horizon(self, n_steps: int) -> bool:
+        """Lay demand out far enough for ``n_steps`` more steps; True if the state arrays were
+        replaced by larger ones (a batch holding them must take the new ones)."""
         if n_steps < 0:
             raise ConfigError(f"cannot step a negative number of steps ({n_steps})")
         end = self.steps + n_steps
-        if end > self._horizon_steps:
-            self._extend_schedule(max(end, 2 * self._horizon_steps))
-        kernels.simulate(self._static, self._dyn, n_steps)
+        if end <= self._horizon_steps:
+            return False
+        self._extend_schedule(max(end, 2 * self._horizon_steps))
+        return True
+
+    def spawn(self, seed: int) -> Engine:
+        """Another engine on the same scenario and options with its own seed and state, sharing
+        this one's read-only layout (drivables, crossings, routes) instead of rebuilding it."""
+        twin = copy.copy(self)
+        twin._seed = int(seed)
+        twin._horizon_steps = 0
+        del twin._veh_flow, twin._dyn
+        twin._extend_schedule(self._horizon_steps)
+        twin.reset()
+        return twin
 
     # ------------------------------------------------------------------ signals
     @property

@@ -25,7 +25,7 @@ slower on this kernel. Per-vehicle helpers are inlined and take scalars or plain
 from __future__ import annotations
 
 import numpy as np
-from numba import njit
+from numba import njit, prange
 
 from c2t_env.core.lanechange import plan_lane_changes, settle_lane_changes
 from c2t_env.core.rules import (
@@ -1218,3 +1218,27 @@ def gather_vehicles(st, dy, out_vehicle, out_drivable):
                 out_drivable[j] = d
                 j += 1
     return j
+
+
+# ----------------------------------------------------------------------------- batches
+@njit(cache=True, error_model="numpy", nogil=True, parallel=True)
+def simulate_batch(statics, dynamics, n_steps):
+    """:func:`simulate` on every copy of a batch, the copies spread over the cores.
+
+    Args:
+        statics: typed list of ``Static``, one per copy.
+        dynamics: typed list of ``Dynamic``, one per copy (advanced in place).
+        n_steps: int64[n_copies]: steps to advance each copy by.
+    """
+    n = len(statics)
+    for i in prange(n):
+        b = np.int64(i)  # prange counts in uint64; the typed lists index with int64
+        simulate(statics[b], dynamics[b], n_steps[b])
+
+
+@njit(cache=True, error_model="numpy", nogil=True)
+def request_phases_batch(statics, dynamics, requested, switched):
+    """:func:`request_phases` on every copy: ``requested`` and ``switched`` are
+    ``int32[n_copies, n_signals]`` and ``int8[n_copies, n_signals]``."""
+    for i in range(len(statics)):
+        request_phases(statics[i], dynamics[i], requested[i], switched[i])
