@@ -6,15 +6,21 @@ seconds. Each step follows CityFlow's ``Engine::nextStep`` (``REFERENCE.md`` sec
 1. emission: vehicles whose emission step has come join their first lane's entry buffer;
 2. entry: the head of each entry buffer enters its lane when the lane's tail is farther than
    the tail's length plus the entering vehicle's ``minGap``;
-3. crossings: each junction crossing of two lane links learns, per side, the vehicle nearest to
+3. lane changes, with ``Static.lane_change`` (:mod:`c2t_env.core.lanechange`: signals, their
+   schedule, new shadows), then every leader again, as CityFlow does;
+4. crossings: each junction crossing of two lane links learns, per side, the vehicle nearest to
    it (:func:`notify_crosses`, CityFlow's ``notifyCross``);
-4. decision: every running vehicle's next speed from the state at the start of the step
+5. decision: every running vehicle's next speed from the state at the start of the step
    (synchronous update): CityFlow's safe-speed car following behind the leader found at the end
-   of the previous step, then the junction rules (red or yellow, a full end lane, the turn speed)
-   and the yield at crossings (:func:`must_yield`, CityFlow's ``Cross::canPass``);
-5. movement: trapezoid position update, transfers between drivables, trip completion;
-6. leaders: every vehicle's leader and gap from the new positions (:func:`update_leaders`);
-7. signals: yellow and all-red timers advance.
+   of the previous step, the lane-change yields, then the junction rules (red or yellow, a full
+   end lane, the turn speed) and the yield at crossings (``rules.must_yield``, CityFlow's
+   ``Cross::canPass``);
+6. movement: trapezoid position update, transfers between drivables, trip completion; then the
+   lane changes' progress and ends, and LLMLight's look at the signals' incoming lanes;
+7. leaders: every vehicle's leader and gap from the new positions (:func:`update_leaders`);
+8. signals: yellow and all-red timers advance.
+
+:func:`simulate_batch` runs :func:`simulate` on every copy of a batch in a ``prange`` loop.
 
 Implementation note: every phase function copies the arrays it uses out of the ``Static`` and
 ``Dynamic`` named tuples into locals before its loops. Touching a tuple of many arrays inside a
@@ -90,7 +96,6 @@ FLAG_HARSH = 2  # veh_flags bit: the vehicle braked harshly in the previous step
 MAX_PATH_LOOKAHEAD = 64  # drivables a leader search may cross (the distance limit ends it first)
 
 _jit = njit(cache=True, error_model="numpy", nogil=True)
-_inline = njit(cache=True, error_model="numpy", nogil=True, inline="always")
 
 
 # ----------------------------------------------------------------------------- signals
