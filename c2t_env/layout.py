@@ -148,36 +148,39 @@ class SignalLayout:
         )
 
     def approach_sums(self, lane_values: np.ndarray) -> np.ndarray:
-        """Sum of a per-lane quantity over each approach, ``float64[n_signals, 4]``."""
-        return segment_sums(lane_values[self.approach_lanes], self.approach_lane_offsets).reshape(
-            -1, N_APPROACHES
-        )
+        """Sum of a per-lane quantity over each approach, ``float64[..., n_signals, 4]`` for
+        ``lane_values[..., n_lanes]`` (any leading batch dimensions)."""
+        sums = segment_sums(lane_values[..., self.approach_lanes], self.approach_lane_offsets)
+        return sums.reshape(*sums.shape[:-1], -1, N_APPROACHES)
 
     def movement_pressure(self, lane_counts: np.ndarray) -> np.ndarray:
-        """Per-lane pressure of every road link, ``float64[n_roadlinks]`` (see module doc)."""
+        """Per-lane pressure of every road link, ``float64[..., n_roadlinks]`` (see module doc)."""
         counts = lane_counts.astype(np.float64)
         n_in = np.diff(self.roadlink_in_offsets)
         n_out = np.diff(self.roadlink_out_offsets)
         mean_in = segment_sums(
-            counts[self.roadlink_in_lanes], self.roadlink_in_offsets
+            counts[..., self.roadlink_in_lanes], self.roadlink_in_offsets
         ) / np.maximum(n_in, 1)
         mean_out = segment_sums(
-            counts[self.roadlink_out_lanes], self.roadlink_out_offsets
+            counts[..., self.roadlink_out_lanes], self.roadlink_out_offsets
         ) / np.maximum(n_out, 1)
         return mean_in - mean_out
 
     def movement_pressure_sum(self, lane_counts: np.ndarray) -> np.ndarray:
-        """LLMLight's pressure of every road link, ``float64[n_roadlinks]``: summed over its
+        """LLMLight's pressure of every road link, ``float64[..., n_roadlinks]``: summed over its
         incoming lanes, each lane's count minus the sum over its outgoing lanes (the exit road's
         lanes in the datasets)."""
         counts = lane_counts.astype(np.float64)
         n_in = np.diff(self.roadlink_in_offsets)
-        total_in = segment_sums(counts[self.roadlink_in_lanes], self.roadlink_in_offsets)
-        total_out = segment_sums(counts[self.roadlink_out_lanes], self.roadlink_out_offsets)
+        total_in = segment_sums(counts[..., self.roadlink_in_lanes], self.roadlink_in_offsets)
+        total_out = segment_sums(counts[..., self.roadlink_out_lanes], self.roadlink_out_offsets)
         return total_in - n_in * total_out
 
 
 def segment_sums(values: np.ndarray, offsets: np.ndarray) -> np.ndarray:
-    """Sums of ``values[offsets[k]:offsets[k+1]]`` for every k (empty segments give 0)."""
-    csum = np.concatenate([[0.0], np.cumsum(values, dtype=np.float64)])
-    return csum[offsets[1:]] - csum[offsets[:-1]]
+    """Sums of ``values[..., offsets[k]:offsets[k+1]]`` for every k along the last axis (empty
+    segments give 0), ``float64[..., len(offsets) - 1]``."""
+    values = np.asarray(values)
+    csum = np.zeros((*values.shape[:-1], values.shape[-1] + 1))
+    np.cumsum(values, axis=-1, dtype=np.float64, out=csum[..., 1:])
+    return csum[..., offsets[1:]] - csum[..., offsets[:-1]]

@@ -37,6 +37,7 @@ of the paper's caption schema, dtype :data:`RECORD_DTYPE`.
 from __future__ import annotations
 
 import math
+from collections.abc import Sequence
 
 import numpy as np
 
@@ -252,54 +253,76 @@ def intersection_records(engine: Engine, layout: SignalLayout | None = None) -> 
 
     Pass the signals' ``layout`` when calling this often (it is derived from the network).
     """
-    layout = layout or SignalLayout.build(engine.network, engine.signal_intersections)
-    dy = engine.state
-    n_sig = engine.n_signals
-    rec = np.zeros(n_sig, dtype=RECORD_DTYPE)
+    return intersection_records_batch([engine], layout)[0]
+
+
+def intersection_records_batch(
+    engines: Sequence[Engine], layout: SignalLayout | None = None
+) -> np.ndarray:
+    """:func:`intersection_records` of every copy of a batch, ``RECORD_DTYPE[n_copies, n]``.
+
+    ``engines`` are copies of one scenario (a :class:`~c2t_env.batch.BatchedEngine`'s, say);
+    the records are computed for all of them at once.
+    """
+    first = engines[0]
+    layout = layout or SignalLayout.build(first.network, first.signal_intersections)
+    n_lanes = first.network.n_lanes
+    n_sig = first.n_signals
+    n_b = len(engines)
+    states = [e.state for e in engines]
+    rec = np.zeros((n_b, n_sig), dtype=RECORD_DTYPE)
     rec["signal"] = np.arange(n_sig)
-    rec["time"] = engine.time
-    rec["phase"] = dy.signal_phase
-    rec["elapsed"] = dy.signal_elapsed
-    rec["changing"] = dy.signal_mode != 0
-    counts = engine.lane_vehicle_counts()
-    stopped, wait = engine.lane_stop_stats()
+    rec["time"] = np.array([e.time for e in engines])[:, None]
+    rec["phase"] = np.stack([dy.signal_phase for dy in states])
+    rec["elapsed"] = np.stack([dy.signal_elapsed for dy in states])
+    rec["changing"] = np.stack([dy.signal_mode for dy in states]) != 0
+    counts = np.stack([dy.ring_count[:n_lanes] for dy in states])
+    stopped = np.stack([dy.lane_stopped for dy in states])
+    wait = np.stack([dy.lane_wait for dy in states])
     rec["vehicles"] = layout.approach_sums(counts)
     rec["queue"] = layout.approach_sums(stopped)
     pressure = layout.movement_pressure(counts)
-    per_approach = np.zeros((n_sig, N_APPROACHES))
-    rl_signal = engine.static.roadlink_signal
+    rl_signal = first.static.roadlink_signal
     ok = (rl_signal >= 0) & (layout.roadlink_approach >= 0)
-    np.add.at(per_approach, (rl_signal[ok], layout.roadlink_approach[ok]), pressure[ok])
-    rec["pressure"] = per_approach
-    rec["incoming"] = rec["vehicles"].sum(axis=1)
-    rec["outgoing"] = np.bincount(
-        layout.outgoing_signal, weights=counts[layout.outgoing_lanes], minlength=n_sig
-    )
-    rec["waiting_time"] = np.bincount(
-        layout.incoming_signal, weights=wait[layout.incoming_lanes], minlength=n_sig
-    )
-    iv = dy.signal_interval
-    present = iv[:, I_VEHICLE_STEPS] / np.maximum(iv[:, I_STEPS], 1.0)
-    rec["delay"] = np.where(present > 0, iv[:, I_DELAY] / np.maximum(present, 1e-12), 0.0)
-    rec["throughput"] = iv[:, I_THROUGHPUT]
-    rec["harsh_brakes"] = iv[:, I_HARSH]
-    rec["red_light_risk"] = (iv[:, I_RED_RUNS] + iv[:, I_DILEMMA]) > 0
-    pct = ttc_percentiles(dy.signal_ttc_hist, (0.1, 0.5))
-    rec["ttc_p10"] = pct[:, 0]
-    rec["ttc_p50"] = pct[:, 1]
+    cell = rl_signal[ok] * N_APPROACHES + layout.roadlink_approach[ok]
+    per_approach = np.zeros((n_b, n_sig * N_APPROACHES))
+    np.add.at(per_approach, (slice(None), cell), pressure[:, ok])
+    rec["pressure"] = per_approach.reshape(n_b, n_sig, N_APPROACHES)
+    rec["incoming"] = rec["vehicles"].sum(axis=-1)
+    rec["outgoing"] = _per_signal(counts[:, layout.outgoing_lanes], layout.outgoing_signal, n_sig)
+    rec["waiting_time"] = _per_signal(wait[:, layout.incoming_lanes], layout.incoming_signal, n_sig)
+    iv = np.stack([dy.signal_interval for dy in states])
+    present = iv[..., I_VEHICLE_STEPS] / np.maximum(iv[..., I_STEPS], 1.0)
+    rec["delay"] = np.where(present > 0, iv[..., I_DELAY] / np.maximum(present, 1e-12), 0.0)
+    rec["throughput"] = iv[..., I_THROUGHPUT]
+    rec["harsh_brakes"] = iv[..., I_HARSH]
+    rec["red_light_risk"] = (iv[..., I_RED_RUNS] + iv[..., I_DILEMMA]) > 0
+    hist = np.stack([dy.signal_ttc_hist for dy in states]).reshape(n_b * n_sig, -1)
+    pct = ttc_percentiles(hist, (0.1, 0.5)).reshape(n_b, n_sig, 2)
+    rec["ttc_p10"] = pct[..., 0]
+    rec["ttc_p50"] = pct[..., 1]
     # the vehicle nearest a stop line, over each signal's approach lanes
-    front = engine.lane_front_vehicles()[layout.signal_lanes]
-    has = layout.signal_lanes_mask & (front >= 0)
-    safe = np.where(has, front, 0)
-    dist = np.where(has, engine.network.lane_length[layout.signal_lanes] - dy.veh_dis[safe], np.inf)
-    j = np.argmin(dist, axis=1)
+    lane_length = first.network.lane_length[layout.signal_lanes]
     rows = np.arange(n_sig)
-    v = safe[rows, j]
-    found = has[rows, j]
-    rec["near_speed"] = np.where(found, dy.veh_speed[v], np.nan)
-    rec["near_acc"] = np.where(found, dy.veh_acc[v], np.nan)
-    rec["near_distance"] = np.where(found, dist[rows, j], np.nan)
+    for b, dy in enumerate(states):
+        front = dy.lane_front[layout.signal_lanes]
+        has = layout.signal_lanes_mask & (front >= 0)
+        safe = np.where(has, front, 0)
+        dist = np.where(has, lane_length - dy.veh_dis[safe], np.inf)
+        j = np.argmin(dist, axis=1)
+        v = safe[rows, j]
+        found = has[rows, j]
+        rec["near_speed"][b] = np.where(found, dy.veh_speed[v], np.nan)
+        rec["near_acc"][b] = np.where(found, dy.veh_acc[v], np.nan)
+        rec["near_distance"][b] = np.where(found, dist[rows, j], np.nan)
     return rec
+
+
+def _per_signal(values: np.ndarray, signal: np.ndarray, n_sig: int) -> np.ndarray:
+    """Sums of ``values[:, k]`` by ``signal[k]``, ``float64[n_copies, n_sig]``."""
+    out = np.zeros((values.shape[0], n_sig))
+    np.add.at(out, (slice(None), signal), values)
+    return out
 
 
 __all__ = [
@@ -308,6 +331,8 @@ __all__ = [
     "TTC_CAP",
     "EpisodeRecorder",
     "intersection_records",
+    "intersection_records_batch",
+    "llmlight_travel_time",
     "network_metrics",
     "ttc_percentiles",
 ]

@@ -1,8 +1,10 @@
 """Observation functions of the traffic env, in a registry selectable by name.
 
 An observation function is built once per env (it may precompute index arrays) and then maps the
-engine's current state to a ``float32[n_agents, dim]`` array. It declares its own ``Box`` space:
-every value it returns lies inside (values are scaled and clipped to the declared bounds).
+engine's current state to a ``float32[n_agents, dim]`` array, or the states of a batch of copies
+of one scenario (:meth:`Observation.batch`) to ``float32[n_copies, n_agents, dim]``: the built-in
+ones compute a single engine as a batch of one. It declares its own ``Box`` space: every value it
+returns lies inside (values are scaled and clipped to the declared bounds).
 
 * ``pressure_queue`` (default): per agent, the one-hot of the current green phase, a flag for
   "changing" (yellow/all-red), then per movement (road link, padded to the most movements of any
@@ -23,7 +25,7 @@ Custom observations: subclass :class:`Observation` and register it with
 
 from __future__ import annotations
 
-from collections.abc import Callable
+from collections.abc import Callable, Sequence
 
 import numpy as np
 from gymnasium import spaces
@@ -66,13 +68,25 @@ class Observation:
 
     def __call__(self, engine: Engine) -> np.ndarray:
         """Observations of all agents now, ``float32[n_agents, dim]``."""
-        raise NotImplementedError
+        return self.batch([engine])[0]
 
-    def _phase_part(self, engine: Engine) -> np.ndarray:
-        n = engine.n_signals
-        part = np.zeros((n, self.max_phases + 1), dtype=np.float32)
-        part[np.arange(n), engine.state.signal_phase] = 1.0
-        part[:, -1] = engine.state.signal_mode != 0
+    def batch(self, engines: Sequence[Engine]) -> np.ndarray:
+        """Observations of every copy's agents, ``float32[n_copies, n_agents, dim]``.
+
+        ``engines`` run the scenario this function was built for. The default stacks the
+        single-engine calls; a subclass that overrides only ``__call__`` gets it for free.
+        """
+        if type(self).__call__ is Observation.__call__:
+            raise NotImplementedError(f"{type(self).__name__} defines neither __call__ nor batch")
+        return np.stack([self(e) for e in engines])
+
+    def _phase_part(self, engines: Sequence[Engine]) -> np.ndarray:
+        phase = np.stack([e.state.signal_phase for e in engines])
+        changing = np.stack([e.state.signal_mode for e in engines]) != 0
+        b, n = phase.shape
+        part = np.zeros((b, n, self.max_phases + 1), dtype=np.float32)
+        np.put_along_axis(part, phase[..., None].astype(np.int64), 1.0, axis=2)
+        part[..., -1] = changing
         return part
 
 
@@ -120,21 +134,25 @@ class PressureQueue(Observation):
     def dim(self) -> int:
         return self.max_phases + 1 + 4 * self.max_movements
 
-    def movement_counts(self, engine: Engine) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
-        """Per road link, vehicles per lane: incoming, stopped (queue) and outgoing."""
+    def movement_counts(
+        self, engines: Sequence[Engine]
+    ) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
+        """Per copy and road link, vehicles per lane: incoming, stopped (queue) and outgoing,
+        each ``float64[n_copies, n_roadlinks]``."""
         layout = self.layout
-        counts = engine.lane_vehicle_counts().astype(np.float64)
-        stopped = engine.lane_waiting_counts().astype(np.float64)
+        n_lanes = engines[0].network.n_lanes
+        counts = np.stack([e.state.ring_count[:n_lanes] for e in engines]).astype(np.float64)
+        stopped = np.stack([e.state.lane_stopped for e in engines]).astype(np.float64)
         in_lanes, in_offsets = layout.roadlink_in_lanes, layout.roadlink_in_offsets
-        incoming = segment_sums(counts[in_lanes], in_offsets) / self._n_in
-        queue = segment_sums(stopped[in_lanes], in_offsets) / self._n_in
+        incoming = segment_sums(counts[:, in_lanes], in_offsets) / self._n_in
+        queue = segment_sums(stopped[:, in_lanes], in_offsets) / self._n_in
         outgoing = (
-            segment_sums(counts[layout.roadlink_out_lanes], layout.roadlink_out_offsets)
+            segment_sums(counts[:, layout.roadlink_out_lanes], layout.roadlink_out_offsets)
             / self._n_out
         )
         return incoming, queue, outgoing
 
-    def _parts(self, engine: Engine, counts: tuple[np.ndarray, ...]) -> list[np.ndarray]:
+    def _parts(self, engines: Sequence[Engine], counts: tuple[np.ndarray, ...]) -> list[np.ndarray]:
         incoming, queue, outgoing = counts
         feats = np.stack(
             [
@@ -143,13 +161,14 @@ class PressureQueue(Observation):
                 outgoing / self._out_scale,
                 incoming / self._in_scale - outgoing / self._out_scale,
             ],
-            axis=1,
+            axis=-1,
         )
-        per_agent = feats[self._movement] * self._mask[..., None]
-        return [self._phase_part(engine), per_agent.reshape(engine.n_signals, -1)]
+        per_agent = feats[:, self._movement] * self._mask[..., None]
+        b, n = per_agent.shape[:2]
+        return [self._phase_part(engines), per_agent.reshape(b, n, -1)]
 
-    def __call__(self, engine: Engine) -> np.ndarray:
-        out = np.concatenate(self._parts(engine, self.movement_counts(engine)), axis=1)
+    def batch(self, engines: Sequence[Engine]) -> np.ndarray:
+        out = np.concatenate(self._parts(engines, self.movement_counts(engines)), axis=-1)
         return np.clip(out, -OBS_BOUND, OBS_BOUND).astype(np.float32)
 
 
@@ -170,21 +189,24 @@ class PhasePressure(PressureQueue):
                 rl = net.phase_roadlinks[lo:hi].tolist()
                 rows += [s * self.max_phases + k] * len(rl)
                 links += rl
-        self._rows = np.asarray(rows, dtype=np.int64)
+        # rows grow with (signal, phase): cell c sums links[cell_offsets[c]:cell_offsets[c + 1]]
         self._links = np.asarray(links, dtype=np.int64)
         self._n_cells = engine.n_signals * self.max_phases
+        self._cell_offsets = np.searchsorted(
+            np.asarray(rows, dtype=np.int64), np.arange(self._n_cells + 1)
+        )
 
     @property
     def dim(self) -> int:
         return super().dim + 2 * self.max_phases
 
-    def _parts(self, engine: Engine, counts: tuple[np.ndarray, ...]) -> list[np.ndarray]:
+    def _parts(self, engines: Sequence[Engine], counts: tuple[np.ndarray, ...]) -> list[np.ndarray]:
         incoming, queue, outgoing = counts
-        parts = super()._parts(engine, counts)
+        parts = super()._parts(engines, counts)
         # per-lane pressure of every movement (SignalLayout.movement_pressure), then per phase
         for values in (incoming - outgoing, queue):
-            summed = np.bincount(self._rows, weights=values[self._links], minlength=self._n_cells)
-            parts.append(summed.reshape(engine.n_signals, self.max_phases) / PHASE_SCALE)
+            summed = segment_sums(values[:, self._links], self._cell_offsets)
+            parts.append(summed.reshape(len(engines), -1, self.max_phases) / PHASE_SCALE)
         return parts
 
 
@@ -209,10 +231,11 @@ class LaneCounts(Observation):
     def dim(self) -> int:
         return self.max_phases + 1 + self.max_lanes
 
-    def __call__(self, engine: Engine) -> np.ndarray:
-        counts = engine.lane_vehicle_counts() / self._scale
-        lanes = counts[self._lane] * self._mask
-        out = np.concatenate([self._phase_part(engine), lanes], axis=1)
+    def batch(self, engines: Sequence[Engine]) -> np.ndarray:
+        n_lanes = engines[0].network.n_lanes
+        counts = np.stack([e.state.ring_count[:n_lanes] for e in engines]) / self._scale
+        lanes = counts[:, self._lane] * self._mask
+        out = np.concatenate([self._phase_part(engines), lanes], axis=-1)
         return np.clip(out, -OBS_BOUND, OBS_BOUND).astype(np.float32)
 
 
