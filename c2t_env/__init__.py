@@ -7,7 +7,7 @@ __version__ = "0.1.0"
 
 
 def parallel_env(scenario="grid_3x4", **options):
-    """The traffic ``ParallelEnv`` (``traffic_v0``); see :class:`c2t_env.env.TrafficParallelEnv`."""
+    """The traffic ``ParallelEnv`` (``traffic_v1``); see :class:`c2t_env.env.TrafficParallelEnv`."""
     from c2t_env.env import parallel_env as _parallel_env
 
     return _parallel_env(scenario, **options)

@@ -95,7 +95,16 @@ class BatchedEngine:
 
     def reset_copy(self, b: int, seed: int | None = None) -> None:
         """Start copy ``b`` over alone (with a new seed, if given)."""
-        self.engines[b].reset(seed)
+        self.reset_copies([b], None if seed is None else [seed])
+
+    def reset_copies(self, copies: Iterable[int], seeds: Iterable[int] | None = None) -> None:
+        """Start the given copies over (with new seeds, one per copy, if given)."""
+        copies = [int(b) for b in copies]
+        new = [None] * len(copies) if seeds is None else [int(s) for s in seeds]
+        if len(new) != len(copies):
+            raise ConfigError(f"reset_copies needs {len(copies)} seeds, got {len(new)}")
+        for b, s in zip(copies, new, strict=True):
+            self.engines[b].reset(s)
         self._take_state()
 
     def run_steps(self, n_steps: int | np.ndarray) -> None:

@@ -1,6 +1,6 @@
 """The PettingZoo ``ParallelEnv``: one agent per traffic-light controller (TLC).
 
-``traffic_v0``: agents ``tls_0 .. tls_{n-1}``, one per signalised intersection in roadnet order.
+``traffic_v1``: agents ``tls_0 .. tls_{n-1}``, one per signalised intersection in roadnet order.
 
 Decisions (``decision=``):
 
@@ -30,6 +30,11 @@ layer (``c2t_reward``) reads. Episodes end by truncation at ``horizon`` seconds.
 
 Version history:
     v0: first version.
+    v1: CityFlow's dynamics in full: vehicles give way at junction crossings, leaders are found
+        after movement, vehicles may overlap (no position clamps), turn speed 8.3333 m/s, JSON
+        numbers read as CityFlow reads them; optional lane changing (``lane_change``) and the
+        ``llmlight`` protocol; the MDP is :class:`~c2t_env.vector.VectorTrafficEnv`'s one-copy
+        case.
 """
 
 from __future__ import annotations
@@ -44,23 +49,12 @@ from gymnasium.utils import EzPickle
 from pettingzoo import ParallelEnv
 from pettingzoo.utils import parallel_to_aec, wrappers
 
-from c2t_env.engine import Engine, SignalTiming, timing_preset
 from c2t_env.errors import ConfigError
-from c2t_env.layout import SignalLayout
-from c2t_env.metrics import (
-    RECORD_DTYPE,
-    TTC_CAP,
-    EpisodeRecorder,
-    intersection_records,
-    network_metrics,
-)
-from c2t_env.observations import make_observation
-from c2t_env.protocols import get_protocol
-from c2t_env.rewards import make_reward
-from c2t_env.scenarios import get_scenario
+from c2t_env.metrics import TTC_CAP
 from c2t_env.scenarios.network import Scenario
+from c2t_env.vector import VectorTrafficEnv
 
-ENV_NAME = "traffic_v0"
+ENV_NAME = "traffic_v1"
 
 #: Keys of every agent's info dict (fixed from ``reset()`` on, all numeric).
 INFO_KEYS = (
@@ -151,78 +145,58 @@ class TrafficParallelEnv(ParallelEnv, EzPickle):
             render_mode=render_mode,
             seed=seed,
         )
-        self.protocol = get_protocol(protocol)
-        if self.protocol.name == "llmlight":
-            decision, delta_time, yellow, all_red = _llmlight_options(
-                self.protocol, decision, delta_time, yellow, all_red, timing
-            )
-        decision = decision or "phase_switch"
-        if action_mode not in ("phase", "keep_switch"):
-            raise ConfigError(f"action_mode must be 'phase' or 'keep_switch', got {action_mode!r}")
-        if decision not in ("phase_switch", "fixed"):
-            raise ConfigError(f"decision must be 'phase_switch' or 'fixed', got {decision!r}")
         if render_mode not in (None, "rgb_array", "human"):
             raise ConfigError(
                 f"render_mode must be None, 'rgb_array' or 'human', got {render_mode!r}"
             )
-        if not horizon > 0:
-            raise ConfigError(f"horizon must be > 0 s, got {horizon}")
-        preset = timing_preset(timing)
-        self.timing = SignalTiming(
-            green=float(delta_time),
-            yellow=preset.yellow if yellow is None else float(yellow),
-            all_red=preset.all_red if all_red is None else float(all_red),
-        )
-        if decision == "fixed" and self.timing.change_time >= self.timing.green:
-            raise ConfigError(
-                f"decision='fixed' needs delta_time ({delta_time} s) longer than yellow + all-red "
-                f"({self.timing.change_time} s)"
-            )
-        self.scenario = scenario if isinstance(scenario, Scenario) else get_scenario(scenario)
-        self.lane_change = self.protocol.lane_change if lane_change is None else bool(lane_change)
-        self.engine = Engine(
-            self.scenario,
+        # the MDP itself is the one-copy case of the array env
+        self._vec = VectorTrafficEnv(
+            scenario,
+            1,
+            seeds=[seed or 0],
+            delta_time=delta_time,
+            yellow=yellow,
+            all_red=all_red,
+            timing=timing,
             dt=dt,
-            seed=seed or 0,
-            timing=self.timing,
-            phase_set=phase_set,
             horizon=horizon,
-            lane_change=self.lane_change,
+            observation=observation,
+            reward=reward,
+            reward_kwargs=reward_kwargs,
+            action_mode=action_mode,
+            decision=decision,
+            phase_set=phase_set,
+            protocol=protocol,
+            lane_change=lane_change,
         )
-        self.horizon = float(horizon)
+        vec = self._vec
+        self.scenario = vec.scenario
+        self.protocol = vec.settings.protocol
+        self.timing = vec.timing
+        self.decision = vec.decision
+        self.lane_change = vec.settings.lane_change
+        self.engine = vec.engines[0]
+        self.layout = vec.layout
+        self.horizon = vec.horizon
         self.action_mode = action_mode
-        self.decision = decision
         self.render_mode = render_mode
         self._default_seed = seed
-        self.layout = SignalLayout.build(self.scenario.network, self.engine.signal_intersections)
-        self._observe = make_observation(observation, self.engine, self.layout)
-        self._reward_fn = make_reward(reward, **(reward_kwargs or {}))
-        n = self.engine.n_signals
-        if n == 0:
-            raise ConfigError(f"scenario {self.scenario.name!r} has no signalised intersection")
+        n = vec.n_agents
         self.possible_agents = [f"tls_{k}" for k in range(n)]
         self.agents: list[str] = []
         self._index = {a: k for k, a in enumerate(self.possible_agents)}
-        obs_space = self._observe.space()
+        obs_space = vec.observation.space()
         self._obs_spaces = {a: obs_space for a in self.possible_agents}
-        if action_mode == "phase":
-            self._act_spaces = {
-                a: spaces.Discrete(int(self.engine.n_green_phases[k]))
-                for a, k in self._index.items()
-            }
-        else:
-            self._act_spaces = {a: spaces.Discrete(2) for a in self.possible_agents}
+        self._act_spaces = {
+            a: spaces.Discrete(int(vec.n_actions[k])) for a, k in self._index.items()
+        }
         self.state_space = spaces.Box(
             float(obs_space.low.min()),
             float(obs_space.high.max()),
             shape=(n * obs_space.shape[0],),
             dtype=np.float32,
         )
-        self._records = np.zeros(n, dtype=RECORD_DTYPE)
-        self._next_decision = np.zeros(n, dtype=np.int64)
-        self._acting = np.ones(n, dtype=bool)
         self._obs = np.zeros((n, obs_space.shape[0]), dtype=np.float32)
-        self._recorder: EpisodeRecorder | None = None
         self._renderer = None
 
     # ------------------------------------------------------------------ spaces
@@ -251,18 +225,8 @@ class TrafficParallelEnv(ParallelEnv, EzPickle):
         """Start an episode. Returns ``(observations, infos)``."""
         if seed is None:
             seed = self._default_seed if self._default_seed is not None else self.engine.seed
-        self.engine.reset(int(seed))
+        self._obs = self._vec.reset([int(seed)])[0]
         self.agents = self.possible_agents[:]
-        self._next_decision[:] = 0
-        self._acting[:] = True
-        self.engine.begin_interval()
-        self._records = intersection_records(self.engine, self.layout)
-        self._recorder = EpisodeRecorder(
-            self.engine, self.layout, wait_scope=self.protocol.wait_scope
-        )
-        if not self.protocol.sample_every_interval:  # the default samples the decision at t=0
-            self._recorder.sample(self.engine)
-        self._obs = self._observe(self.engine)
         zeros = np.zeros(len(self.possible_agents))
         return self._obs_dict(), self._info_dict(zeros)
 
@@ -274,55 +238,21 @@ class TrafficParallelEnv(ParallelEnv, EzPickle):
         """
         if not self.agents:
             raise ConfigError("step() called on an ended episode: call reset() first")
-        engine = self.engine
-        n = engine.n_signals
-        now = engine.steps
-        request = np.full(n, -1, dtype=np.int64)
+        request = np.full((1, len(self.possible_agents)), -1, dtype=np.int64)
+        acting = self._vec.acting[0]
         for agent, action in actions.items():
             k = self._agent_index(agent)
-            if not self._acting[k]:
-                continue
-            a = self._check_action(agent, action)
-            if self.action_mode == "phase":
-                request[k] = a
-            else:
-                target = int(engine.state.signal_target[k])
-                request[k] = target if a == 0 else (target + 1) % int(engine.n_green_phases[k])
-        acting = self._acting
-        # an acting agent that sent no action keeps its phase
-        keep = acting & (request < 0)
-        request[keep] = engine.state.signal_target[keep]
-        switched = engine.set_phases(np.where(acting, request, -1))
-        green = round(self.timing.green / engine.dt)
-        change = round(self.timing.change_time / engine.dt)
-        if self.decision == "phase_switch":
-            self._next_decision[acting] = now + green
-            if now > 0:
-                self._next_decision[acting & switched] += change
-        else:
-            self._next_decision[:] = now + green
-        end = round(self.horizon / engine.dt)
-        target = min(int(self._next_decision.min()), end)
-        engine.run_steps(max(target - now, 1))
-
-        self._acting = self._next_decision <= engine.steps
-        records = intersection_records(engine, self.layout)
-        rewards = np.zeros(n)
-        if self._acting.any():
-            idx = np.flatnonzero(self._acting)
-            rewards[idx] = np.asarray(
-                self._reward_fn(self._records[idx], records[idx]), dtype=np.float64
-            )
-            self._records[idx] = records[idx]
-            engine.begin_interval(self._acting)
-        self._recorder.sample(engine)
-        self._obs = self._observe(engine)
-        truncated = engine.steps >= end
+            if acting[k]:
+                request[0, k] = self._check_action(agent, action)
+        out = self._vec.step(request)  # an acting agent that sent no action keeps its phase
+        self._obs = out.observation[0]
+        rewards = out.reward[0]
+        truncated = bool(out.truncated[0])
         obs = self._obs_dict()
         infos = self._info_dict(rewards)
         rew = {a: float(rewards[k]) for a, k in self._index.items()}
         terms = dict.fromkeys(self.possible_agents, False)
-        truncs = dict.fromkeys(self.possible_agents, bool(truncated))
+        truncs = dict.fromkeys(self.possible_agents, truncated)
         if truncated:
             self.agents = []
         return obs, rew, terms, truncs, infos
@@ -341,13 +271,14 @@ class TrafficParallelEnv(ParallelEnv, EzPickle):
         return {a: self._obs[k] for a, k in self._index.items()}
 
     def _info_dict(self, rewards: np.ndarray) -> dict[str, dict[str, float]]:
-        rec = self._records
+        rec = self._vec._records[0]
+        acting = self._vec._acting[0]
         ttc = np.nan_to_num(rec["ttc_p10"], nan=TTC_CAP)
         infos = {}
         for a, k in self._index.items():
             infos[a] = {
                 "intersection": float(self.engine.signal_intersections[k]),
-                "acting": float(self._acting[k]),
+                "acting": float(acting[k]),
                 "time": self.engine.time,
                 "queue": float(rec["queue"][k].sum()),
                 "pressure": float(rec["incoming"][k] - rec["outgoing"][k]),
@@ -368,16 +299,16 @@ class TrafficParallelEnv(ParallelEnv, EzPickle):
 
         Row ``k`` belongs to agent ``tls_k``; dtype :data:`c2t_env.metrics.RECORD_DTYPE`.
         """
-        return self._records.copy()
+        return self._vec.records()[0]
 
     @property
     def acting(self) -> np.ndarray:
         """Which agents act at the current time (``bool[n_agents]``)."""
-        return self._acting.copy()
+        return self._vec.acting[0]
 
     def episode_metrics(self) -> dict[str, float]:
         """Network metrics of the episode so far (ATT, AQL, AWT, TTC, harsh brakes, ...)."""
-        return network_metrics(self.engine, self._recorder)
+        return self._vec.episode_metrics(0)
 
     # ------------------------------------------------------------------ render
     def render(self):
@@ -412,28 +343,6 @@ class TrafficParallelEnv(ParallelEnv, EzPickle):
 
     def __repr__(self) -> str:
         return f"TrafficParallelEnv({self.scenario.name!r}, agents={len(self.possible_agents)})"
-
-
-def _llmlight_options(protocol, decision, delta_time, yellow, all_red, timing):
-    """The env options LLMLight's protocol fixes, or a ConfigError naming the one in the way."""
-    t = protocol.timing
-    clashes = [
-        f"{name}={value!r}"
-        for name, value, ok in (
-            ("decision", decision, decision in (None, "fixed")),
-            ("delta_time", delta_time, float(delta_time) == t.green),
-            ("yellow", yellow, yellow is None or float(yellow) == t.yellow),
-            ("all_red", all_red, all_red is None or float(all_red) == t.all_red),
-            ("timing", timing, timing in ("paper", "llmlight")),
-        )
-        if not ok
-    ]
-    if clashes:
-        raise ConfigError(
-            f"protocol='llmlight' fixes decision='fixed', delta_time={t.green:g}, yellow="
-            f"{t.yellow:g}, all_red={t.all_red:g}; got {', '.join(clashes)}"
-        )
-    return "fixed", t.green, t.yellow, t.all_red
 
 
 def parallel_env(scenario: Any = "grid_3x4", **options: Any) -> TrafficParallelEnv:

@@ -326,7 +326,232 @@ def _resolve_tlc(
     return chosen
 
 
-class C2TReward(BaseParallelWrapper):
+class RewardMix:
+    """The C2T reward's arithmetic without an env: mask, streams, statistics, schedule.
+
+    :class:`C2TReward` applies it to a PettingZoo env, one step's acting agents at a time; the
+    TorchRL env (:mod:`c2t_env.torch_env`) applies it to the acting agents of all the copies of
+    a batch in one :meth:`mix` call. The arguments are :class:`C2TReward`'s (see there).
+
+    Args:
+        scorer: ``score(records) -> float64[n]`` (``None`` only with ``intrinsic=False``).
+        agents: The names of the statistics' rows (the TLC agents, in order).
+    """
+
+    #: The columns of :meth:`mix`'s table.
+    info_keys: tuple[str, ...] = INFO_KEYS
+
+    def __init__(
+        self,
+        scorer: Any,
+        agents: list[str],
+        *,
+        mask: SafetyMask | None = SafetyMask(),  # a frozen dataclass: safe as a default
+        kappa_unsafe: float = 1.0,
+        schedule: Schedule | None = None,
+        normalize: bool = True,
+        clip: float | None = 5.0,
+        intrinsic: bool = True,
+        stats: str = "shared",
+        epsilon: float = 1e-8,
+        lambda_after_norm: bool = False,
+    ) -> None:
+        if intrinsic and not callable(getattr(scorer, "score", None)):
+            raise RewardConfigError(
+                f"scorer must have a score(records) method, got {type(scorer).__name__} "
+                "(pass intrinsic=False to train without the intrinsic reward)"
+            )
+        if mask is not None and not isinstance(mask, SafetyMask):
+            raise RewardConfigError(f"mask must be a SafetyMask or None, got {mask!r}")
+        if schedule is None:
+            schedule = ConstantSchedule(1.0)
+        elif not isinstance(schedule, Schedule):
+            raise RewardConfigError(
+                f"schedule must be a c2t_reward.schedules.Schedule, got {schedule!r}"
+            )
+        if stats not in ("shared", "per_agent"):
+            raise RewardConfigError(f"stats must be 'shared' or 'per_agent', got {stats!r}")
+        if not agents:
+            raise RewardConfigError("the reward needs at least one TLC agent")
+        self.scorer = scorer if intrinsic else None
+        self.mask = mask
+        self.kappa_unsafe = _finite("kappa_unsafe", kappa_unsafe, minimum=0.0)
+        self.schedule = schedule
+        self.normalize = bool(normalize)
+        self.clip = None if clip is None else _finite("clip", clip, minimum=0.0, strict=True)
+        self.intrinsic = bool(intrinsic)
+        self.stats_mode = stats
+        self.lambda_after_norm = bool(lambda_after_norm)
+        self.tlc_agents: list[str] = list(agents)
+        shape = (3,) if stats == "shared" else (len(self.tlc_agents), 3)
+        eps = _finite("epsilon", epsilon, minimum=0.0, strict=True)
+        self.rms = RunningMeanStd(shape, epsilon=eps)
+        self._blank: dict[str, float] | None = None
+        # c2t/safe reports the default mask's verdict when the mask is switched off
+        self._verdict = mask if mask is not None else SafetyMask()
+        self._needs_fields = self._verdict.fields
+
+    # ------------------------------------------------------------------ trainer API
+    @property
+    def lam(self) -> float:
+        """The current lambda(t)."""
+        return self.schedule.value
+
+    def set_progress(self, frames: int) -> None:
+        """Set the training progress (frames collected so far) that drives lambda."""
+        self.schedule.set_progress(frames)
+
+    def report_return(self, episode_return: float) -> None:
+        """Report a finished episode's external return to the schedule (performance gate)."""
+        self.schedule.report_return(episode_return)
+
+    def freeze(self) -> None:
+        """Stop updating the statistics (evaluation); the rewards still use them."""
+        self.rms.freeze()
+
+    def unfreeze(self) -> None:
+        """Update the statistics again."""
+        self.rms.unfreeze()
+
+    @property
+    def frozen(self) -> bool:
+        """Whether the statistics are frozen."""
+        return self.rms.frozen
+
+    @property
+    def needs_fields(self) -> tuple[str, ...]:
+        """Record fields the mask reads."""
+        return self._needs_fields
+
+    def state_dict(self) -> dict[str, Any]:
+        """Statistics, schedule and settings, for a checkpoint."""
+        return {
+            "version": _STATE_VERSION,
+            "tlc_agents": list(self.tlc_agents),
+            "stats_mode": self.stats_mode,
+            "rms": self.rms.state_dict(),
+            "schedule": self.schedule.state_dict(),
+        }
+
+    def load_state_dict(self, state: Mapping[str, Any]) -> None:
+        """Restore :meth:`state_dict`'s output.
+
+        Raises:
+            RewardConfigError: The checkpoint is of another version, other TLC agents or
+                another statistics mode.
+        """
+        if state.get("version") != _STATE_VERSION:
+            raise RewardConfigError(
+                f"reward-wrapper state has version {state.get('version')!r}, expected "
+                f"{_STATE_VERSION}"
+            )
+        if list(state.get("tlc_agents", [])) != self.tlc_agents:
+            raise RewardConfigError(
+                f"reward-wrapper state is for TLC agents {state.get('tlc_agents')}, this "
+                f"wrapper has {self.tlc_agents}"
+            )
+        if state.get("stats_mode") != self.stats_mode:
+            raise RewardConfigError(
+                f"reward-wrapper state has stats {state.get('stats_mode')!r}, this wrapper "
+                f"{self.stats_mode!r}"
+            )
+        self.rms.load_state_dict(state["rms"])
+        self.schedule.load_state_dict(state["schedule"])
+
+    # ------------------------------------------------------------------ the mix
+    def blank_info(self, lam: float) -> dict[str, float]:
+        """The ``c2t/*`` infos of an agent without a new o' (cached: lambda rarely changes)."""
+        cached = self._blank
+        if cached is None or cached["c2t/lambda"] != lam:
+            cached = dict.fromkeys(INFO_KEYS, 0.0)
+            cached["c2t/mask"] = 1.0
+            cached["c2t/safe"] = 1.0
+            cached["c2t/lambda"] = float(lam)
+            self._blank = cached
+        return cached
+
+    def mix(
+        self, r_ext: np.ndarray, records: np.ndarray, rows: np.ndarray, lam: float | None = None
+    ) -> np.ndarray:
+        """The mixed reward of ``k`` acting agents, with one scorer call and one kernel call.
+
+        The statistics take the ``k`` values in one merge (unless frozen or without
+        normalisation): a batch of copies updates them once per step, in the same way as one
+        env's acting agents do.
+
+        Args:
+            r_ext: ``float64[k]`` env rewards.
+            records: ``structured[k]`` the agents' records of o'.
+            rows: ``int64[k]`` each agent's index in :attr:`tlc_agents` (its statistics row in
+                the ``per_agent`` mode).
+            lam: lambda (default: the schedule's current value).
+
+        Returns:
+            ``float64[k, 11]``: columns in :data:`INFO_KEYS` order, the reward last.
+
+        Raises:
+            RewardError: A non-finite env reward or score, or a scorer output of the wrong shape.
+        """
+        k = len(r_ext)
+        lam = self.lam if lam is None else lam
+        r_ext = np.asarray(r_ext, dtype=np.float64)
+        if self.intrinsic:
+            score = np.asarray(self.scorer.score(records), dtype=np.float64)
+            if score.shape != (k,):
+                raise RewardError(
+                    f"scorer.score() returned shape {score.shape} for {k} records; expected ({k},)"
+                )
+        else:
+            score = r_ext  # not read
+        verdict = self._verdict
+        harsh = records["harsh_brakes"] if verdict.harsh_brakes_max is not None else r_ext
+        rms = self.rms
+        stats = rms.stats
+        # The kernel updates copies: the statistics object stays a pure value.
+        count, mean, var = stats.count.copy(), stats.mean.copy(), stats.var.copy()
+        if self.stats_mode == "shared":
+            stat_row = np.zeros(k, dtype=np.int64)
+            count2, mean2, var2 = count[None], mean[None], var[None]
+        else:
+            stat_row = np.asarray(rows, dtype=np.int64)
+            count2, mean2, var2 = count, mean, var
+        table = np.empty((k, len(INFO_KEYS)))
+        code = mix_kernel(
+            r_ext,
+            score,
+            np.asarray(records["ttc_p10"], dtype=np.float64),
+            np.asarray(records["near_acc"], dtype=np.float64),
+            np.asarray(records["red_light_risk"], dtype=np.float64),
+            np.asarray(harsh, dtype=np.float64),
+            verdict.ttc_min,
+            verdict.a_max,
+            verdict.red_light,
+            math.inf if verdict.harsh_brakes_max is None else verdict.harsh_brakes_max,
+            self.mask is not None,
+            self.intrinsic,
+            lam,
+            self.lambda_after_norm,
+            self.kappa_unsafe,
+            self.normalize,
+            not rms.frozen,
+            stat_row,
+            count2,
+            mean2,
+            var2,
+            rms.epsilon,
+            math.inf if self.clip is None else self.clip,
+            table,
+        )
+        if code != MIX_OK:
+            bad = "the env reward" if code == MIX_BAD_REWARD else "scorer.score()"
+            names = sorted({self.tlc_agents[int(r)] for r in np.asarray(rows).tolist()})
+            raise RewardError(f"{bad} is not finite for some of {names}")
+        if self.normalize and not rms.frozen:
+            rms.stats = RunningStats(count, mean, var)
+        return table
+
+
+class C2TReward(RewardMix, BaseParallelWrapper):
     """Mixes the scorer's intrinsic reward into the TLC agents' rewards (see the module doc).
 
     Args:
@@ -375,116 +600,35 @@ class C2TReward(BaseParallelWrapper):
         possible = getattr(env, "possible_agents", None)
         if not possible:
             raise RewardConfigError("env must be a PettingZoo ParallelEnv with possible_agents")
-        super().__init__(env)
-        if intrinsic and not callable(getattr(scorer, "score", None)):
-            raise RewardConfigError(
-                f"scorer must have a score(records) method, got {type(scorer).__name__} "
-                "(pass intrinsic=False to train without the intrinsic reward)"
-            )
+        BaseParallelWrapper.__init__(self, env)
+        RewardMix.__init__(
+            self,
+            scorer,
+            _resolve_tlc(list(possible), tlc_agents),
+            mask=mask,
+            kappa_unsafe=kappa_unsafe,
+            schedule=schedule,
+            normalize=normalize,
+            clip=clip,
+            intrinsic=intrinsic,
+            stats=stats,
+            epsilon=epsilon,
+            lambda_after_norm=lambda_after_norm,
+        )
         if adapter is None:
             adapter = EnvRecordsAdapter()
         elif not isinstance(adapter, RecordAdapter):
             raise RewardConfigError(
                 f"adapter must have reset() and records() methods, got {type(adapter).__name__}"
             )
-        if mask is not None and not isinstance(mask, SafetyMask):
-            raise RewardConfigError(f"mask must be a SafetyMask or None, got {mask!r}")
-        if schedule is None:
-            schedule = ConstantSchedule(1.0)
-        elif not isinstance(schedule, Schedule):
-            raise RewardConfigError(
-                f"schedule must be a c2t_reward.schedules.Schedule, got {schedule!r}"
-            )
-        if stats not in ("shared", "per_agent"):
-            raise RewardConfigError(f"stats must be 'shared' or 'per_agent', got {stats!r}")
-        self.scorer = scorer if intrinsic else None
         self.adapter = adapter
-        self.mask = mask
-        self.kappa_unsafe = _finite("kappa_unsafe", kappa_unsafe, minimum=0.0)
-        self.schedule = schedule
-        self.normalize = bool(normalize)
-        self.clip = None if clip is None else _finite("clip", clip, minimum=0.0, strict=True)
-        self.intrinsic = bool(intrinsic)
-        self.stats_mode = stats
-        self.lambda_after_norm = bool(lambda_after_norm)
-        self.tlc_agents: list[str] = _resolve_tlc(list(possible), tlc_agents)
-        shape = (3,) if stats == "shared" else (len(self.tlc_agents), 3)
-        eps = _finite("epsilon", epsilon, minimum=0.0, strict=True)
-        self.rms = RunningMeanStd(shape, epsilon=eps)
         self._episode_ext = 0.0
         self.last_episode_ext_return: float | None = None
-        self._blank: dict[str, float] | None = None
-        self._zero_rows = np.zeros(len(self.tlc_agents), dtype=np.int64)
-        # c2t/safe reports the default mask's verdict when the mask is switched off
-        self._verdict = mask if mask is not None else SafetyMask()
-        self._needs_fields = self._verdict.fields
-
-    # ------------------------------------------------------------------ trainer API
-    @property
-    def lam(self) -> float:
-        """The current lambda(t)."""
-        return self.schedule.value
-
-    def set_progress(self, frames: int) -> None:
-        """Set the training progress (frames collected so far) that drives lambda."""
-        self.schedule.set_progress(frames)
-
-    def report_return(self, episode_return: float) -> None:
-        """Report a finished episode's external return to the schedule (performance gate)."""
-        self.schedule.report_return(episode_return)
 
     @property
     def episode_ext_return(self) -> float:
         """Sum of the TLC agents' raw external rewards in the current episode."""
         return self._episode_ext
-
-    def freeze(self) -> None:
-        """Stop updating the statistics (evaluation); the rewards still use them."""
-        self.rms.freeze()
-
-    def unfreeze(self) -> None:
-        """Update the statistics again."""
-        self.rms.unfreeze()
-
-    @property
-    def frozen(self) -> bool:
-        """Whether the statistics are frozen."""
-        return self.rms.frozen
-
-    def state_dict(self) -> dict[str, Any]:
-        """Statistics, schedule and settings, for a checkpoint."""
-        return {
-            "version": _STATE_VERSION,
-            "tlc_agents": list(self.tlc_agents),
-            "stats_mode": self.stats_mode,
-            "rms": self.rms.state_dict(),
-            "schedule": self.schedule.state_dict(),
-        }
-
-    def load_state_dict(self, state: Mapping[str, Any]) -> None:
-        """Restore :meth:`state_dict`'s output.
-
-        Raises:
-            RewardConfigError: The checkpoint is of another version, other TLC agents or
-                another statistics mode.
-        """
-        if state.get("version") != _STATE_VERSION:
-            raise RewardConfigError(
-                f"reward-wrapper state has version {state.get('version')!r}, expected "
-                f"{_STATE_VERSION}"
-            )
-        if list(state.get("tlc_agents", [])) != self.tlc_agents:
-            raise RewardConfigError(
-                f"reward-wrapper state is for TLC agents {state.get('tlc_agents')}, this "
-                f"wrapper has {self.tlc_agents}"
-            )
-        if state.get("stats_mode") != self.stats_mode:
-            raise RewardConfigError(
-                f"reward-wrapper state has stats {state.get('stats_mode')!r}, this wrapper "
-                f"{self.stats_mode!r}"
-            )
-        self.rms.load_state_dict(state["rms"])
-        self.schedule.load_state_dict(state["schedule"])
 
     # ------------------------------------------------------------------ env API
     def reset(
@@ -497,7 +641,7 @@ class C2TReward(BaseParallelWrapper):
         self._check_records(self.adapter.records(self.env, self.tlc_agents, obs, infos))
         self._episode_ext = 0.0
         lam = self.lam
-        blank = self._blank_info(lam)
+        blank = self.blank_info(lam)
         infos = dict(infos)
         for agent in self.tlc_agents:
             if agent in infos:
@@ -529,7 +673,7 @@ class C2TReward(BaseParallelWrapper):
         if acting:
             self._mix(acting, records, rewards, infos, lam)
         if idle:
-            blank = self._blank_info(lam)
+            blank = self.blank_info(lam)
             for i in idle:
                 agent = tlc[i]
                 rewards[agent] = 0.0
@@ -542,17 +686,6 @@ class C2TReward(BaseParallelWrapper):
         return obs, rewards, terms, truncs, infos
 
     # ------------------------------------------------------------------ internals
-    def _blank_info(self, lam: float) -> dict[str, float]:
-        """The ``c2t/*`` infos of an agent without a new o' (cached: lambda rarely changes)."""
-        cached = self._blank
-        if cached is None or cached["c2t/lambda"] != lam:
-            cached = dict.fromkeys(INFO_KEYS, 0.0)
-            cached["c2t/mask"] = 1.0
-            cached["c2t/safe"] = 1.0
-            cached["c2t/lambda"] = float(lam)
-            self._blank = cached
-        return cached
-
     def _check_records(self, records: np.ndarray) -> None:
         names = getattr(getattr(records, "dtype", None), "names", None)
         if names is None:
@@ -578,62 +711,9 @@ class C2TReward(BaseParallelWrapper):
         """Mixed rewards and ``c2t/*`` infos of the acting TLC agents (rows ``acting``)."""
         tlc = self.tlc_agents
         names = [tlc[i] for i in acting]
-        k = len(names)
-        rec = records if k == len(tlc) else _take_rows(records, acting)
+        rec = records if len(names) == len(tlc) else _take_rows(records, acting)
         r_list = [float(rewards[a]) for a in names]
-        r_ext = np.array(r_list)
-        if self.intrinsic:
-            score = np.asarray(self.scorer.score(rec), dtype=np.float64)
-            if score.shape != (k,):
-                raise RewardError(
-                    f"scorer.score() returned shape {score.shape} for {k} records; expected ({k},)"
-                )
-        else:
-            score = r_ext  # not read
-        verdict = self._verdict
-        harsh = rec["harsh_brakes"] if verdict.harsh_brakes_max is not None else r_ext
-        rms = self.rms
-        stats = rms.stats
-        # The kernel updates copies: the statistics object stays a pure value.
-        count, mean, var = stats.count.copy(), stats.mean.copy(), stats.var.copy()
-        if self.stats_mode == "shared":
-            stat_row = self._zero_rows[:k]
-            count2, mean2, var2 = count[None], mean[None], var[None]
-        else:
-            stat_row = np.array(acting, dtype=np.int64)
-            count2, mean2, var2 = count, mean, var
-        table = np.empty((k, len(INFO_KEYS)))
-        code = mix_kernel(
-            r_ext,
-            score,
-            np.asarray(rec["ttc_p10"], dtype=np.float64),
-            np.asarray(rec["near_acc"], dtype=np.float64),
-            np.asarray(rec["red_light_risk"], dtype=np.float64),
-            np.asarray(harsh, dtype=np.float64),
-            verdict.ttc_min,
-            verdict.a_max,
-            verdict.red_light,
-            math.inf if verdict.harsh_brakes_max is None else verdict.harsh_brakes_max,
-            self.mask is not None,
-            self.intrinsic,
-            lam,
-            self.lambda_after_norm,
-            self.kappa_unsafe,
-            self.normalize,
-            not rms.frozen,
-            stat_row,
-            count2,
-            mean2,
-            var2,
-            rms.epsilon,
-            math.inf if self.clip is None else self.clip,
-            table,
-        )
-        if code != MIX_OK:
-            bad = "the env reward" if code == MIX_BAD_REWARD else "scorer.score()"
-            raise RewardError(f"{bad} is not finite for some of {names}")
-        if self.normalize and not rms.frozen:
-            rms.stats = RunningStats(count, mean, var)
+        table = self.mix(np.array(r_list), rec, np.array(acting, dtype=np.int64), lam)
         self._episode_ext += sum(r_list)
         for agent, row in zip(names, table.tolist(), strict=True):
             rewards[agent] = row[-1]
@@ -648,6 +728,7 @@ __all__ = [
     "STREAMS",
     "C2TReward",
     "RewardConfigError",
+    "RewardMix",
     "SafetyMask",
     "Scorer",
 ]

@@ -11,7 +11,7 @@ from pettingzoo.test import api_test, parallel_api_test
 from pettingzoo.utils import aec_to_parallel, parallel_to_aec
 
 import c2t_env
-from c2t_env import traffic_v0
+from c2t_env import traffic_v1
 from c2t_env.env import INFO_KEYS, TrafficParallelEnv
 from c2t_env.errors import ConfigError
 from c2t_env.metrics import RECORD_DTYPE
@@ -60,9 +60,9 @@ def test_aec_api():
 
 
 def test_module_style_access():
-    par = traffic_v0.parallel_env("grid_3x4", **SHORT)
-    assert par.metadata["name"] == "traffic_v0"
-    aec = traffic_v0.env("grid_3x4", **SHORT)
+    par = traffic_v1.parallel_env("grid_3x4", **SHORT)
+    assert par.metadata["name"] == "traffic_v1"
+    aec = traffic_v1.env("grid_3x4", **SHORT)
     aec.reset(seed=0)
     assert aec.agents == par.possible_agents
 

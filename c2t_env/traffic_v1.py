@@ -1,6 +1,6 @@
-"""``traffic_v0``: PettingZoo-style module access, ``from c2t_env import traffic_v0``.
+"""``traffic_v1``: PettingZoo-style module access, ``from c2t_env import traffic_v1``.
 
-``traffic_v0.parallel_env(...)`` is the native ParallelEnv, ``traffic_v0.env(...)`` the AEC form.
+``traffic_v1.parallel_env(...)`` is the native ParallelEnv, ``traffic_v1.env(...)`` the AEC form.
 See :mod:`c2t_env.env` for the options and the version history.
 """
 
