@@ -50,25 +50,10 @@ from pettingzoo import ParallelEnv
 from pettingzoo.utils import parallel_to_aec, wrappers
 
 from c2t_env.errors import ConfigError
-from c2t_env.metrics import TTC_CAP
 from c2t_env.scenarios.network import Scenario
-from c2t_env.vector import VectorTrafficEnv
+from c2t_env.vector import INFO_KEYS, VectorTrafficEnv
 
 ENV_NAME = "traffic_v1"
-
-#: Keys of every agent's info dict (fixed from ``reset()`` on, all numeric).
-INFO_KEYS = (
-    "intersection",
-    "acting",
-    "time",
-    "queue",
-    "pressure",
-    "delay",
-    "throughput",
-    "ttc_p10",
-    "harsh_brakes",
-    "red_light_risk",
-)
 
 
 class TrafficParallelEnv(ParallelEnv, EzPickle):
@@ -271,24 +256,8 @@ class TrafficParallelEnv(ParallelEnv, EzPickle):
         return {a: self._obs[k] for a, k in self._index.items()}
 
     def _info_dict(self, rewards: np.ndarray) -> dict[str, dict[str, float]]:
-        rec = self._vec._records[0]
-        acting = self._vec._acting[0]
-        ttc = np.nan_to_num(rec["ttc_p10"], nan=TTC_CAP)
-        infos = {}
-        for a, k in self._index.items():
-            infos[a] = {
-                "intersection": float(self.engine.signal_intersections[k]),
-                "acting": float(acting[k]),
-                "time": self.engine.time,
-                "queue": float(rec["queue"][k].sum()),
-                "pressure": float(rec["incoming"][k] - rec["outgoing"][k]),
-                "delay": float(rec["delay"][k]),
-                "throughput": float(rec["throughput"][k]),
-                "ttc_p10": float(ttc[k]),
-                "harsh_brakes": float(rec["harsh_brakes"][k]),
-                "red_light_risk": float(rec["red_light_risk"][k]),
-            }
-        return infos
+        rows = self._vec.info_table()[0].tolist()
+        return {a: dict(zip(INFO_KEYS, rows[k], strict=True)) for a, k in self._index.items()}
 
     def state(self) -> np.ndarray:
         """Global state for a centralised critic: all observations concatenated (float32)."""

@@ -27,6 +27,7 @@ from c2t_env.errors import ConfigError
 from c2t_env.layout import SignalLayout
 from c2t_env.metrics import (
     RECORD_DTYPE,
+    TTC_CAP,
     EpisodeRecorder,
     intersection_records_batch,
     network_metrics,
@@ -38,6 +39,21 @@ from c2t_env.scenarios import get_scenario
 from c2t_env.scenarios.network import Scenario
 
 DECISIONS = ("phase_switch", "fixed")
+
+#: Keys of every agent's info (fixed from ``reset()`` on, all numeric), the columns of
+#: :meth:`VectorTrafficEnv.info_table`.
+INFO_KEYS = (
+    "intersection",
+    "acting",
+    "time",
+    "queue",
+    "pressure",
+    "delay",
+    "throughput",
+    "ttc_p10",
+    "harsh_brakes",
+    "red_light_risk",
+)
 ACTION_MODES = ("phase", "keep_switch")
 
 
@@ -269,6 +285,25 @@ class VectorTrafficEnv:
     def records(self) -> np.ndarray:
         """Each agent's record of its last decision interval, ``RECORD_DTYPE[B, n_agents]``."""
         return self._records.copy()
+
+    def info_table(self) -> np.ndarray:
+        """Every agent's info, ``float64[B, n_agents, len(INFO_KEYS)]`` (columns
+        :data:`INFO_KEYS`): its intersection, whether it acts now, the time, and its record of
+        the last decision interval (queue, pressure, delay, throughput, TTC P10 with "no
+        closing pair" as :data:`~c2t_env.metrics.TTC_CAP`, harsh brakes, red-light risk)."""
+        rec = self._records
+        table = np.empty((*rec.shape, len(INFO_KEYS)))
+        table[..., 0] = self.batch.engines[0].signal_intersections[None, :]
+        table[..., 1] = self._acting
+        table[..., 2] = np.array([e.time for e in self.batch.engines])[:, None]
+        table[..., 3] = rec["queue"].sum(axis=-1)
+        table[..., 4] = rec["incoming"] - rec["outgoing"]
+        table[..., 5] = rec["delay"]
+        table[..., 6] = rec["throughput"]
+        table[..., 7] = np.nan_to_num(rec["ttc_p10"], nan=TTC_CAP)
+        table[..., 8] = rec["harsh_brakes"]
+        table[..., 9] = rec["red_light_risk"]
+        return table
 
     # ------------------------------------------------------------------ MDP
     def reset(
