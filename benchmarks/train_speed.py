@@ -120,6 +120,65 @@ def torch_site() -> str:
     return str(Path(torch.__file__).parents[1])
 
 
+def kernel_ceiling(
+    scenario: str, episodes: int = 2, seconds: float = 3600.0, cores: int | None = None
+) -> dict:
+    """The most frames/s the simulation kernel alone allows: CPU time of one thread running
+    ``simulate`` for whole episodes of 30 s decisions, scaled to ``cores`` busy cores.
+
+    Two kinds of traffic: random phases (the untrained policy the benchmark's collection runs,
+    with long queues) and MaxPressure's (close to a trained policy's, fewer vehicles on the
+    roads); for random phases also without CityFlow's junction yielding. Thread CPU time does
+    not count time the thread waits for a core, so the figure holds on a shared machine; it
+    leaves out every cost but the kernel's (policy, observations, records).
+    """
+    import os
+
+    import numpy as np
+
+    from c2t_env.controllers import MaxPressureController
+    from c2t_env.core import kernels
+    from c2t_env.core.state import C_VEHICLE_STEPS
+    from c2t_env.engine import Engine
+    from c2t_env.scenarios import get_scenario
+
+    cores = cores or os.cpu_count() or 1
+    sc = get_scenario(scenario)
+    out = {"scenario": scenario, "cores": cores}
+    warm = Engine(sc, seed=99)
+    kernels.simulate(warm.static, warm.state, 5)  # numba's cache loads outside the timing
+    for key, crossing_yield, control in (
+        ("random", True, "random"),
+        ("random_no_yield", False, "random"),
+        ("maxpressure", True, "maxpressure"),
+    ):
+        rng = np.random.default_rng(0)
+        cpu = 0.0
+        steps = 0
+        vehicle_steps = 0
+        for seed in range(episodes):
+            e = Engine(sc, seed=seed, crossing_yield=crossing_yield)
+            mp = MaxPressureController()
+            mp.reset(e)
+            due = np.ones(e.n_signals, dtype=bool)
+            interval = e._seconds_to_steps(30.0)
+            for _ in range(int(seconds // 30.0)):
+                if control == "random":
+                    e.set_phases(rng.integers(0, e.n_green_phases))
+                else:
+                    e.set_phases(mp.act(e, due))
+                v0 = int(e.state.counters[C_VEHICLE_STEPS])
+                t0 = time.thread_time()
+                kernels.simulate(e.static, e.state, interval)
+                cpu += time.thread_time() - t0
+                steps += interval
+                vehicle_steps += int(e.state.counters[C_VEHICLE_STEPS]) - v0
+        out[f"{key}_us_per_copy_step"] = cpu / steps * 1e6
+        out[f"{key}_vehicles"] = vehicle_steps / steps
+        out[f"{key}_ceiling_fps"] = cores / (cpu / steps * interval)
+    return out
+
+
 def whole_speed(cfg) -> list[float]:
     """``charts/SPS`` of every training iteration but the first."""
     from recipes.mappo import train
@@ -154,6 +213,9 @@ def main(argv: list[str] | None = None) -> int:
     parser.add_argument("--profile", action="store_true", help="profile one batch of each path")
     parser.add_argument("--reward-c2t", metavar="SCORER", help="measure reward=c2t with it")
     parser.add_argument("--no-write", action="store_true", help="print only")
+    parser.add_argument(
+        "--ceiling-only", action="store_true", help="only the kernel-alone ceiling per scenario"
+    )
     args = parser.parse_args(argv)
     from recipes.mappo import batch_frames
 
@@ -171,7 +233,20 @@ def main(argv: list[str] | None = None) -> int:
     meta = run_meta(reward="c2t" if args.reward_c2t else "ext")
     rows = []
     profiles: dict[str, str] = {}
+    ceilings = []
     for scenario in args.scenarios:
+        c = kernel_ceiling(scenario)
+        ceilings.append(c)
+        print(
+            f"{scenario:10s} kernel alone, random phases: {c['random_us_per_copy_step']:.1f} us "
+            f"CPU per copy-step ({c['random_vehicles']:.0f} vehicles) -> at most "
+            f"{c['random_ceiling_fps']:.0f} frames/s on {c['cores']} cores (without junction "
+            f"yielding {c['random_no_yield_ceiling_fps']:.0f}); MaxPressure's traffic "
+            f"{c['maxpressure_us_per_copy_step']:.1f} us ({c['maxpressure_vehicles']:.0f} "
+            f"vehicles) -> {c['maxpressure_ceiling_fps']:.0f} frames/s",
+            flush=True,
+        )
+    for scenario in [] if args.ceiling_only else args.scenarios:
         cases = [("native", n) for n in args.num_envs]
         if not args.no_pettingzoo:
             cases.append(("pettingzoo", 1))
@@ -199,7 +274,9 @@ def main(argv: list[str] | None = None) -> int:
             }
             rows.append(row)
             if not args.no_write:  # after every case: a killed run keeps what it measured
-                write_results("train_speed", meta, [*rows, {"profiles": profiles}])
+                write_results(
+                    "train_speed", meta, [*rows, {"profiles": profiles, "ceilings": ceilings}]
+                )
             whole_txt = f"{row['whole_fps']:.0f}" if whole else "-"
             print(
                 f"{scenario:10s} {backend:10s} num_envs={n:<3d} collection "
@@ -211,7 +288,7 @@ def main(argv: list[str] | None = None) -> int:
         print(f"\n--- profile: {name}\n{text}")
     if args.no_write:
         return 0
-    path = write_results("train_speed", meta, [*rows, {"profiles": profiles}])
+    path = write_results("train_speed", meta, [*rows, {"profiles": profiles, "ceilings": ceilings}])
     table = [
         "| scenario | path | num_envs | frames/batch | collection frames/s | whole iterations "
         "frames/s | vs pettingzoo (collection / whole) |",
@@ -230,7 +307,26 @@ def main(argv: list[str] | None = None) -> int:
             f"| {r['scenario']} | {r['path']} | {r['num_envs']} | {r['frames_per_batch']} | "
             f"{r['collection_fps']:.0f} | {whole_txt} | {ratio} |"
         )
-    tables = [table]
+    tables = [table] if rows else []
+    tables.append(
+        [
+            "Kernel alone (thread CPU time of `simulate`, whole episodes of 30 s decisions), "
+            "the most frames/s it allows with every core busy and nothing else to do:",
+            "",
+            "| scenario | traffic | running vehicles | µs CPU per copy-step | ceiling frames/s |",
+            "|---|---|---|---|---|",
+            *(
+                f"| {c['scenario']} | {label} | {c[key + '_vehicles']:.0f} | "
+                f"{c[key + '_us_per_copy_step']:.1f} | {c[key + '_ceiling_fps']:.0f} |"
+                for c in ceilings
+                for key, label in (
+                    ("random", "random phases"),
+                    ("random_no_yield", "random phases, no junction yielding"),
+                    ("maxpressure", "MaxPressure"),
+                )
+            ),
+        ]
+    )
     for name, text in profiles.items():
         tables.append([f"Profile (cProfile, one collection batch), {name}:", "```", text, "```"])
     append_block("train_speed", meta, tables, note=f"reward {meta['reward']}")

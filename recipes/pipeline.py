@@ -124,13 +124,17 @@ def scorer_stages(
     seed: int = 0,
     judge: str = "rubric",
     prompt: str = "default",
+    scorer_options: dict[str, Any] | None = None,
     progress: bool = True,
     log=print,
 ) -> ScorerStages:
     """Run (or resume from ``<out_dir>/cache``) the pipeline's stages 1-3 and return the scorer.
 
     The same stages and cache keys as :func:`run_pipeline`, which calls this; experiments that
-    need one fixed scorer (``benchmarks/c2t_sweep.py``) call it alone.
+    need one fixed scorer (``benchmarks/c2t_sweep.py``) call it alone. ``scorer_options`` are
+    further :class:`~c2t_reward.distil.scorer.ScorerConfig` fields of stage 3 (e.g. the caption
+    ablation's ``variant`` and ``caption_variant``): the scorers of several options share stages
+    1-2, and each has its own stage 3.
     """
     from c2t_reward.distil.preferences import fit_labels
     from c2t_reward.distil.scorer import ScorerConfig
@@ -233,7 +237,12 @@ def scorer_stages(
         )
 
     # 3. scorer ----------------------------------------------------------------------------
-    scorer_cfg = ScorerConfig(epochs=budget.scorer_epochs, seed=seed, progress=False)
+    try:
+        scorer_cfg = ScorerConfig(
+            epochs=budget.scorer_epochs, seed=seed, progress=False, **(scorer_options or {})
+        )
+    except TypeError as exc:
+        raise PipelineError(f"scorer_options: {exc}") from None
     st_scorer = Stage(cache, "scorer", _digest(st_label.key, scorer_cfg.to_dict()))
     if not st_scorer.done:
         t = time.perf_counter()

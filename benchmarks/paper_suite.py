@@ -1,0 +1,899 @@
+"""Every experiment of the paper from one command, beside the paper's own numbers.
+
+    python benchmarks/paper_suite.py --suite all --budget paper
+    python benchmarks/paper_suite.py --suite main --budget paper --seeds 0 1   # part of a suite
+    python benchmarks/paper_suite.py --suite all --budget quick                # minutes: plumbing
+
+Suites (``--suite``, several allowed; ``all`` is every one, in this order):
+
+* ``main`` (Table main_jh): FixedTime, MaxPressure, Efficient-/Advanced-MaxPressure, the RL
+  baselines of ``recipes.dqn`` where it exists, MAPPO ext and MAPPO c2t on each main scenario;
+  ATT, AQL, AWT, TTC P10/P25, harsh brakes/km, stops per vehicle and speed variance, mean +- std
+  over the seeds.
+* ``scale`` (Table main_ny): MAPPO ext and c2t trained on the large networks, and the policies
+  trained on the first main scenario evaluated zero-shot on them (where the observation shapes
+  agree).
+* ``transfer`` (Table transfer): the source scenario's scorer used on the target: ext-only,
+  C2T zero-shot, C2T with a fraction of target preferences, and the fusion of the source and
+  target scorers (the last two where ``c2t_reward`` has them); the paper's "Steps" as the frames
+  each needs to reach MaxPressure's ATT on the target (the threshold is printed).
+* ``stress`` (Table stress): FixedTime, MaxPressure and the main suite's policies on the
+  ``<scenario>_surge`` (x4 arrivals for 5 minutes) and ``<scenario>_24h`` variants; ATT, AWT,
+  oscillation, and the safety mask's activation over time (a plot) where evaluation gives it.
+* ``ablation`` (Figure ablation_bars): no r_phi, no mask, no normalisation, constant lambda, and
+  no mask + no normalisation, beside the full C2T reward; a bar chart with error bars.
+* ``captions`` (Table caption_ablation): scorers fitted on the same labels with numeric-only,
+  caption-only and fusion models and with shuffled, unit-less captions: offline AUC and Spearman
+  (held-out pairs), and downstream ATT/AWT of MAPPO c2t with each.
+* ``curves`` (Figure curves): evaluation ATT and TTC P10 against frames, mean and range over
+  seeds, for ext and c2t on each main scenario (from the main suite's runs).
+
+Every run (a scorer's stages, a training, an evaluation) is cached under ``--out``/cache by a
+content hash of what defines it, the code revision of the parts it ran included (the bytes of
+``c2t_env`` for a controller's evaluation; of ``c2t_env``, ``c2t_reward``, ``recipes`` and
+``conf`` for a training): a rerun resumes, a killed training resumes from its checkpoint, and
+runs shared by suites (the main suite's c2t run is the ablation's and the caption ablation's
+full row) run once. Configs are composed by Hydra (``recipes.config.compose_config``) from the
+same overrides a ``python -m recipes.mappo`` command line takes; each run's overrides are kept
+in its cache folder's ``done.json``.
+
+Outputs: ``--out``/<suite>.md and .json, figures as PNG beside them; with ``--budget paper``
+also a dated block per suite in ``benchmarks/RESULTS.md`` (date, machine, commit, budget,
+seeds, wall time per run) and ``benchmarks/results/paper_suite_<suite>.json`` (``--no-write``
+keeps them out; ``--write`` puts a quick run in). The paper's own number is shown beside ours
+wherever the paper gives one: its values come from a different simulator setting (its ATTs of
+about 60 s are not CityFlow's published ATTs of these datasets, about 250-480 s), so the
+comparison is of direction and order, not of level.
+
+``--budget quick`` maps every dataset to the synthetic grids (``grid_3x4``; ``grid_4x4`` for
+scale and as the transfer target) with 5-minute episodes, 2 iterations and a tiny scorer: the
+whole suite in minutes, for tests. ``--budget paper`` is the real one (hours per suite on two
+cores); run seeds of one suite in separate processes if there are cores to spare (they share the
+cache).
+"""
+
+from __future__ import annotations
+
+import argparse
+import hashlib
+import importlib.util
+import json
+import math
+import sys
+import time
+from dataclasses import asdict, dataclass, field, replace
+from pathlib import Path
+from typing import Any
+
+from _common import HERE, append_block, mean_std, run_meta, write_results
+
+ROOT = HERE.parent
+SUITES = ("main", "scale", "transfer", "stress", "ablation", "captions", "curves")
+METRICS = (
+    "att",
+    "aql",
+    "awt",
+    "ttc_p10",
+    "ttc_p25",
+    "harsh_brakes_per_km",
+    "stops_per_vehicle",
+    "speed_variance",
+    "oscillation",
+)
+HEAD = {
+    "att": "ATT (s)",
+    "aql": "AQL",
+    "awt": "AWT (s)",
+    "ttc_p10": "TTC P10 (s)",
+    "ttc_p25": "TTC P25 (s)",
+    "harsh_brakes_per_km": "harsh/km",
+    "stops_per_vehicle": "stops/veh",
+    "speed_variance": "speed var",
+    "oscillation": "oscillation",
+    "auc": "AUC",
+    "spearman": "Spearman",
+}
+CONTROLLERS = {
+    "FixedTime": "fixedtime",
+    "MaxPressure": "maxpressure",
+    "Efficient-MP": "efficient_maxpressure",
+    "Advanced-MP": "advanced_maxpressure",
+}
+#: RL baselines of ``recipes.dqn`` (issue 13), run where that recipe exists: label -> algo.
+RL_BASELINES = {
+    "MPLight": "mplight",
+    "PressLight": "presslight",
+    "CoLight": "colight",
+    "Efficient-CoLight": "efficient_colight",
+    "Advanced-CoLight": "advanced_colight",
+    "AttendLight": "attendlight",
+}
+#: The ablation's arms: label -> reward config overrides.
+ABLATIONS = {
+    "C2T (full)": ["reward=c2t"],
+    "no r_phi": ["reward=c2t_no_intrinsic"],
+    "no mask": ["reward=c2t_no_mask"],
+    "no norm": ["reward=c2t_no_norm"],
+    "constant lambda": ["reward=c2t_const_lambda"],
+    "no mask + no norm": ["reward=c2t_no_mask", "reward.normalize=false", "reward.clip=null"],
+}
+#: The caption ablation's scorers: label -> ScorerConfig options (None: the default scorer).
+CAPTION_ARMS = {
+    "Numeric-only": {"variant": "numeric_only"},
+    "Caption-only": {"variant": "caption_only"},
+    "Fusion": {"variant": "fusion"},
+    "Shuffled / No-units": {"variant": "fusion", "caption_variant": "shuffled_no_units"},
+    "C2T (full)": None,
+}
+
+# The paper's numbers (../shared/spec/c2t-paper.tex), by table.
+PAPER_MAIN = {  # scenario -> {"ext": (ATT, AQL, AWT), "c2t": (...)}; "Baseline" taken as ext
+    "jinan_1": {"ext": (62.30, 14.80, 21.50), "c2t": (56.10, 13.10, 19.40)},
+    "jinan_2": {"ext": (58.90, 13.10, 19.70), "c2t": (53.00, 11.80, 17.90)},
+    "hangzhou_1": {"ext": (71.40, 16.30, 24.20), "c2t": (65.10, 14.90, 22.00)},
+    "hangzhou_2": {"ext": (68.10, 15.40, 23.10), "c2t": (62.40, 13.90, 21.10)},
+}
+PAPER_SCALE = {"Advanced-CoLight": (95.0, 22.6, 38.4), "MAPPO c2t": (87.9, 20.3, 34.5)}
+PAPER_TRANSFER = {  # ATT, AQL, AWT, steps
+    "ext-only": (72.5, 17.2, 25.8, "100k"),
+    "C2T zero-shot": (68.9, 16.4, 24.6, "80k"),
+    "C2T (1% prefs)": (67.3, 16.0, 23.9, "70k"),
+    "Fusion (50/50)": (66.1, 15.6, 23.5, "65k"),
+}
+PAPER_STRESS = {  # ATT, AWT, oscillation; "baseline" taken as MAPPO ext
+    ("surge", "MAPPO ext"): (105.0, 44.2, 1.00),
+    ("surge", "MAPPO c2t"): (96.8, 40.1, 0.86),
+    ("24h", "MAPPO ext"): (78.5, 29.4, 0.76),
+    ("24h", "MAPPO c2t"): (72.2, 26.9, 0.65),
+}
+PAPER_CAPTIONS = {  # AUC, Spearman, ATT, AWT
+    "Numeric-only": (0.67, 0.41, 64.8, 22.4),
+    "Caption-only": (0.73, 0.49, 63.1, 22.1),
+    "Fusion": (0.78, 0.56, 61.9, 21.6),
+    "Shuffled / No-units": (0.60, 0.30, 66.1, 23.9),
+    "C2T (full)": (0.78, 0.56, 59.3, 20.8),
+}
+
+
+class SuiteError(Exception):
+    """A suite option that cannot be used (the message names it)."""
+
+
+# ----------------------------------------------------------------------------- budgets
+@dataclass(frozen=True)
+class SuiteBudget:
+    """How much work each run of the suite does (every field has a one-line meaning)."""
+
+    seconds: float  # episode length (s) of training and evaluation
+    iterations: int  # PPO iterations per training
+    sample_size: int  # frames per iteration
+    eval_every: int  # evaluate every N iterations (learning curves)
+    eval_seeds: tuple[int, ...]  # env seeds of each evaluation
+    seeds: tuple[int, ...]  # training seeds (mean +- std over them)
+    scorer_budget: str  # the pipeline budget of stages 1-3 (records, labels, scorer)
+    surge_seconds: float  # episode length of the surge variant's evaluation (window 1200-1500 s)
+    day_seconds: float  # episode length of the 24 h variant's evaluation
+    extra: tuple[str, ...] = ()  # further overrides of every training (e.g. fewer env copies)
+
+
+BUDGETS = {
+    # the paper's protocol at the budget of the Jinan 1 table (153,600 frames per run), 5 seeds
+    "paper": SuiteBudget(3600.0, 40, 3840, 5, (0,), (0, 1, 2, 3, 4), "table", 3600.0, 86400.0),
+    # plumbing only: every suite in minutes on two cores
+    "quick": SuiteBudget(300.0, 2, 40, 1, (0,), (0,), "tiny", 1500.0, 1800.0, ("env.num_envs=2",)),
+}
+
+
+@dataclass(frozen=True)
+class SuiteScenarios:
+    """Which scenario each suite runs on."""
+
+    main: tuple[str, ...]
+    scale: tuple[str, ...]
+    transfer: tuple[str, str]  # (source of the scorer, target of the training)
+    stress: tuple[str, ...]
+    ablation: str
+    captions: str
+
+
+SCENARIOS = {
+    "paper": SuiteScenarios(
+        main=("jinan_1", "jinan_2", "jinan_3", "hangzhou_1", "hangzhou_2"),
+        scale=("newyork_16x3", "grid_28x7"),
+        transfer=("jinan_1", "hangzhou_1"),
+        stress=("jinan_1",),
+        ablation="jinan_1",
+        captions="jinan_1",
+    ),
+    "quick": SuiteScenarios(
+        main=("grid_3x4",),
+        scale=("grid_4x4",),
+        transfer=("grid_3x4", "grid_4x4"),
+        stress=("grid_3x4",),
+        ablation="grid_3x4",
+        captions="grid_3x4",
+    ),
+}
+
+
+def code_digest(parts: tuple[str, ...]) -> str:
+    """A hash of the source files (``.py``, ``.yaml``, ``.txt``) under the given folders of the
+    repository: the code revision of the parts a run used."""
+    h = hashlib.sha256()
+    for part in parts:
+        for path in sorted((ROOT / part).rglob("*")):
+            if path.suffix in (".py", ".yaml", ".txt") and "__pycache__" not in path.parts:
+                h.update(str(path.relative_to(ROOT)).encode())
+                h.update(path.read_bytes())
+    return h.hexdigest()[:16]
+
+
+def _short(override: str) -> str:
+    """``reward.scorer=<cache>/scorer-<key>/scorer.pt`` shown as its stage key."""
+    return Path(override.split("=", 1)[1]).parent.name
+
+
+def _digest(*parts: Any) -> str:
+    blob = json.dumps(parts, sort_keys=True, default=str).encode()
+    return hashlib.sha256(blob).hexdigest()[:16]
+
+
+# ----------------------------------------------------------------------------- runner
+@dataclass
+class RunLog:
+    """One run of the suite, for the wall-time table."""
+
+    kind: str
+    name: str
+    seconds: float
+    cached: bool
+
+
+@dataclass
+class Runner:
+    """Runs (or takes from the cache) the suite's scorers, trainings and evaluations."""
+
+    out: Path
+    budget_name: str
+    progress: bool = False
+    log: Any = print
+    rl_baselines: bool = True  # run recipes.dqn's baselines where that recipe exists
+    main_scenarios: tuple[str, ...] | None = None  # in place of the budget's main scenarios
+    runs: list[RunLog] = field(default_factory=list)
+
+    def __post_init__(self) -> None:
+        self.budget = BUDGETS[self.budget_name]
+        self.scenarios = SCENARIOS[self.budget_name]
+        if self.main_scenarios:
+            self.scenarios = replace(self.scenarios, main=tuple(self.main_scenarios))
+        self.cache = self.out / "cache"
+        self.cache.mkdir(parents=True, exist_ok=True)
+        self.code_env = code_digest(("c2t_env",))
+        self.code_all = code_digest(("c2t_env", "c2t_reward", "recipes", "conf"))
+        self._policies: dict[str, Any] = {}
+
+    # -------------------------------------------------------------- cached stages
+    def _cached(self, kind: str, name: str, key: str, compute) -> dict:
+        from recipes.pipeline import Stage
+
+        stage = Stage(self.cache, kind, key)
+        if stage.done:
+            info = stage.info()
+            self.runs.append(RunLog(kind, name, float(info.get("seconds", 0.0)), True))
+            return info
+        self.log(f"[{kind}] {name}")
+        t = time.perf_counter()
+        stage.dir.mkdir(parents=True, exist_ok=True)
+        info = compute(stage.dir)
+        info["seconds"] = time.perf_counter() - t
+        self.runs.append(RunLog(kind, name, info["seconds"], False))
+        return stage.finish(info)
+
+    def scorer(self, scenario: str, options: dict | None = None):
+        """The rubric-judge scorer of ``scenario`` (stages 1-3 of the pipeline, cached there)."""
+        from recipes.pipeline import scorer_stages
+
+        stages = scorer_stages(
+            self.out / "pipeline",
+            scenario=scenario,
+            budget=self.budget.scorer_budget,
+            seed=0,
+            scorer_options=options,
+            progress=self.progress,
+            log=lambda msg: None,
+        )
+        label = f"{scenario} {options or 'default'} ({stages.scorer_path.parent.name})"
+        # stages 1-3 are cached by the pipeline itself: their first computation is shown
+        self.runs.append(RunLog("scorer", label, sum(stages.timings.values()), False))
+        return stages
+
+    def _train_overrides(self, scenario: str, seed: int, reward: list[str]) -> list[str]:
+        b = self.budget
+        return [
+            f"env.scenario={scenario}",
+            f"env.horizon={b.seconds}",
+            f"experiment.seed={seed}",
+            f"experiment.iterations={b.iterations}",
+            f"experiment.eval_every={b.eval_every}",
+            f"experiment.eval_seeds=[{','.join(str(s) for s in b.eval_seeds)}]",
+            f"experiment.checkpoint_every={max(1, b.iterations // 4)}",
+            f"algo.sample_size={b.sample_size}",
+            f"logger.progress={str(self.progress).lower()}",
+            *b.extra,
+            *reward,
+        ]
+
+    def train(self, scenario: str, seed: int, reward: list[str], recipe: str = "mappo") -> dict:
+        """A training run of ``recipes.<recipe>`` (MAPPO unless told) with the reward overrides
+        (``reward=...``, ``reward.scorer=...``); its final evaluation and learning curve."""
+        from recipes.config import compose_config
+
+        overrides = self._train_overrides(scenario, seed, reward)
+        key = _digest("train", recipe, overrides, self.code_all)
+
+        def compute(folder: Path) -> dict:
+            module = importlib.import_module(f"recipes.{recipe}")
+            resume = (folder / "checkpoint.pt").exists()
+            cfg = compose_config([*overrides, f"experiment.resume={str(resume).lower()}"])
+            result = module.train(cfg, folder)
+            return {
+                "overrides": overrides,
+                "command": f"python -m recipes.{recipe} " + " ".join(overrides),
+                "recipe": recipe,
+                "eval": result.eval,
+                "history": result.history,
+                "frames": result.frames,
+                "dir": str(folder),
+            }
+
+        shown = [x if not x.startswith("reward.scorer=") else "scorer " + _short(x) for x in reward]
+        name = f"{recipe} {scenario} seed {seed} {' '.join(shown)}"
+        return self._cached("train", name, key, compute)
+
+    def controller(self, name: str, scenario: str, seconds: float | None = None) -> dict:
+        """Mean evaluation metrics of a rule-based controller on the training protocol."""
+        from recipes.config import compose_config
+        from recipes.mappo import evaluate_controller
+
+        b = self.budget
+        horizon = seconds or b.seconds
+        overrides = [f"env.scenario={scenario}", f"env.horizon={horizon}"]
+        key = _digest("controller", name, overrides, b.eval_seeds, self.code_env)
+
+        def compute(folder: Path) -> dict:
+            cfg = compose_config([*overrides, "reward=ext"])
+            return {"eval": evaluate_controller(name, cfg, list(b.eval_seeds))}
+
+        return self._cached("eval", f"{name} {scenario} {horizon:g} s", key, compute)["eval"]
+
+    def policy_eval(self, run: dict, scenario: str, seconds: float | None = None) -> dict:
+        """A trained policy (``run`` from :meth:`train`) evaluated on another scenario or
+        horizon; ``{"error": ...}`` where its observations do not fit the scenario."""
+        from recipes.config import compose_config
+        from recipes.mappo import evaluate_policy
+
+        b = self.budget
+        horizon = seconds or b.seconds
+        key = _digest("policy_eval", run["dir"], scenario, horizon, b.eval_seeds, self.code_all)
+
+        def compute(folder: Path) -> dict:
+            overrides = [*run["overrides"], f"env.scenario={scenario}", f"env.horizon={horizon}"]
+            cfg = compose_config(overrides)
+            try:
+                # the shared weights in a policy built for this scenario's agents
+                policy = self._policy(run, cfg)
+                return {"eval": evaluate_policy(policy, cfg, list(b.eval_seeds))}
+            except (RuntimeError, ValueError) as exc:  # the observation sizes differ
+                return {"eval": {"error": f"{type(exc).__name__}: {str(exc)[:160]}"}}
+
+        name = f"policy of {Path(run['dir']).name} on {scenario} {horizon:g} s"
+        return self._cached("eval", name, key, compute)["eval"]
+
+    def _policy(self, run: dict, cfg):
+        """The trained policy of ``run`` rebuilt for the env of ``cfg`` (its agents may differ
+        in number: MAPPO's actor shares its weights over agents)."""
+        import torch
+
+        module = importlib.import_module(f"recipes.{run.get('recipe', 'mappo')}")
+        key = (run["dir"], cfg.env.scenario)
+        if key not in self._policies:
+            env, _ = module.make_env(cfg, seed=0)
+            policy = module.make_policy(env, cfg.algo)
+            env.close()
+            state = torch.load(Path(run["dir"]) / "checkpoint.pt", weights_only=False)
+            policy.load_state_dict(state["policy"])
+            self._policies[key] = policy
+        return self._policies[key]
+
+
+# ----------------------------------------------------------------------------- tables
+def _cell(values: list[float | None], digits: int = 2) -> str:
+    mean, std = mean_std(values)
+    if math.isnan(mean):
+        return "n/a"
+    return f"{mean:.{digits}f}" if len(values) == 1 else f"{mean:.{digits}f} ± {std:.{digits}f}"
+
+
+def _paper(value: Any) -> str:
+    return "" if value is None else (f"{value:g}" if isinstance(value, float) else str(value))
+
+
+def _rows_mean(runs: list[dict], keys=METRICS) -> dict[str, list]:
+    return {k: [r.get(k) for r in runs] for k in keys}
+
+
+@dataclass
+class SuiteResult:
+    """What one suite produced: markdown tables, JSON rows and figure paths."""
+
+    name: str
+    tables: list[list[str]]
+    rows: list[dict]
+    figures: list[Path] = field(default_factory=list)
+
+
+def _table(header: list[str], body: list[list[str]]) -> list[str]:
+    return [
+        "| " + " | ".join(header) + " |",
+        "|" + "|".join("---" for _ in header) + "|",
+        *("| " + " | ".join(row) + " |" for row in body),
+    ]
+
+
+def _dqn_available(r: Runner) -> bool:
+    return r.rl_baselines and importlib.util.find_spec("recipes.dqn") is not None
+
+
+def _c2t(scorer) -> list[str]:
+    return ["reward=c2t", f"reward.scorer={scorer.scorer_path}"]
+
+
+def suite_main(r: Runner, seeds: tuple[int, ...]) -> SuiteResult:
+    """Table main_jh: every method on every main scenario, mean +- std over seeds."""
+    body, rows = [], []
+    header = ["scenario", "method", *(HEAD[k] for k in METRICS), "paper ATT / AQL / AWT"]
+    for scenario in r.scenarios.main:
+        scorer = r.scorer(scenario)
+        methods: dict[str, list[dict]] = {}
+        for label, name in CONTROLLERS.items():
+            methods[label] = [r.controller(name, scenario)]
+        if _dqn_available(r):
+            for label, algo in RL_BASELINES.items():
+                methods[label] = [
+                    r.train(scenario, s, ["reward=ext", f"algo={algo}"], recipe="dqn")["eval"]
+                    for s in seeds
+                ]
+        methods["MAPPO ext"] = [r.train(scenario, s, ["reward=ext"])["eval"] for s in seeds]
+        methods["MAPPO c2t"] = [r.train(scenario, s, _c2t(scorer))["eval"] for s in seeds]
+        for label, runs in methods.items():
+            values = _rows_mean(runs)
+            paper = PAPER_MAIN.get(scenario, {}).get(
+                {"MAPPO ext": "ext", "MAPPO c2t": "c2t"}.get(label, "")
+            )
+            body.append(
+                [
+                    scenario,
+                    label,
+                    *(_cell(values[k]) for k in METRICS),
+                    " / ".join(f"{v:g}" for v in paper) if paper else "",
+                ]
+            )
+            rows.append({"scenario": scenario, "method": label, "runs": runs, "paper": paper})
+    return SuiteResult("main", [_table(header, body)], rows)
+
+
+def suite_scale(r: Runner, seeds: tuple[int, ...]) -> SuiteResult:
+    """Table main_ny: MAPPO (and Advanced-CoLight) on the large networks, plus zero-shot."""
+    body, rows = [], []
+    header = ["scenario", "method", "ATT (s)", "AQL", "AWT (s)", "TTC P10 (s)", "paper ATT/AQL/AWT"]
+    source = r.scenarios.main[0]
+    src_scorer = r.scorer(source)
+    zero = {
+        "ext": [r.train(source, s, ["reward=ext"]) for s in seeds],
+        "c2t": [r.train(source, s, _c2t(src_scorer)) for s in seeds],
+    }
+    for scenario in r.scenarios.scale:
+        scorer = r.scorer(scenario)
+        methods: dict[str, list[dict]] = {"MaxPressure": [r.controller("maxpressure", scenario)]}
+        if _dqn_available(r):
+            methods["Advanced-CoLight"] = [
+                r.train(scenario, s, ["reward=ext", "algo=advanced_colight"], recipe="dqn")["eval"]
+                for s in seeds
+            ]
+        methods["MAPPO ext"] = [r.train(scenario, s, ["reward=ext"])["eval"] for s in seeds]
+        methods["MAPPO c2t"] = [r.train(scenario, s, _c2t(scorer))["eval"] for s in seeds]
+        for reward, runs in zero.items():
+            methods[f"MAPPO {reward}, zero-shot from {source}"] = [
+                r.policy_eval(run, scenario) for run in runs
+            ]
+        for label, runs in methods.items():
+            errors = [run["error"] for run in runs if "error" in run]
+            paper = PAPER_SCALE.get(label)
+            if errors:
+                cells = ["n/a", "n/a", "n/a", "n/a"]
+                label = f"{label} ({errors[0]})"
+            else:
+                v = _rows_mean(runs)
+                cells = [_cell(v["att"]), _cell(v["aql"]), _cell(v["awt"]), _cell(v["ttc_p10"])]
+            paper_cell = " / ".join(f"{x:g}" for x in paper) if paper else ""
+            body.append([scenario, label, *cells, paper_cell])
+            rows.append({"scenario": scenario, "method": label, "runs": runs, "paper": paper})
+    return SuiteResult("scale", [_table(header, body)], rows)
+
+
+def frames_to_reach(history: list[dict], threshold: float) -> int | None:
+    """The first evaluation's frames at which ``eval/att`` <= ``threshold`` (None: never)."""
+    for row in history:
+        att = row.get("eval/att")
+        if att is not None and att <= threshold:
+            return int(row["frames"])
+    return None
+
+
+def suite_transfer(r: Runner, seeds: tuple[int, ...]) -> SuiteResult:
+    """Table transfer: the source scenario's scorer on the target scenario."""
+    source, target = r.scenarios.transfer
+    src = r.scorer(source)
+    tgt = r.scorer(target)
+    threshold = r.controller("maxpressure", target)["att"]
+    arms: dict[str, list[str] | None] = {
+        "ext-only": ["reward=ext"],
+        "C2T zero-shot": _c2t(src),
+        "C2T target scorer": _c2t(tgt),
+        "C2T (1% prefs)": _fine_tuned(r, src, target),
+        "Fusion (50/50)": _fusion(src, tgt),
+    }
+    header = ["method", "ATT (s)", "AQL", "AWT (s)", "frames to ATT <= threshold", "paper"]
+    body, rows = [], []
+    for label, reward in arms.items():
+        if reward is None:
+            body.append([label, "n/a", "n/a", "n/a", "not in c2t_reward yet", ""])
+            continue
+        runs = [r.train(target, s, reward) for s in seeds]
+        v = _rows_mean([run["eval"] for run in runs])
+        reach = [frames_to_reach(run["history"], threshold) for run in runs]
+        reached = [x for x in reach if x is not None]
+        steps = (
+            f"{_cell(reached, 0)} ({len(reached)}/{len(reach)} seeds)" if reached else "not reached"
+        )
+        paper = PAPER_TRANSFER.get(label)
+        body.append(
+            [
+                label,
+                _cell(v["att"]),
+                _cell(v["aql"]),
+                _cell(v["awt"]),
+                steps,
+                " / ".join(_paper(x) for x in paper) if paper else "",
+            ]
+        )
+        rows.append({"method": label, "runs": [x["eval"] for x in runs], "frames_to": reach})
+    note = [
+        f"Source scorer: {source}; RL on {target}; threshold: MaxPressure's ATT on {target}, "
+        f"{threshold:.1f} s (evaluated every {r.budget.eval_every} iterations)."
+    ]
+    return SuiteResult("transfer", [note, _table(header, body)], rows)
+
+
+def _fine_tuned(r: Runner, src, target: str) -> list[str] | None:
+    """The source scorer fine-tuned on 1 % of the target's labels, where c2t_reward can."""
+    try:
+        from c2t_reward.distil.preferences import fine_tune_labels  # noqa: F401
+    except ImportError:
+        return None
+    return None  # wired once the fine-tuning API has landed
+
+
+def _fusion(src, tgt) -> list[str] | None:
+    """The 50/50 fusion of the source and target scorers, where the reward config has it."""
+    from recipes.config import RewardConfig
+
+    if "fusion" not in RewardConfig.__dataclass_fields__:
+        return None
+    return None  # wired once the fusion config has landed
+
+
+def suite_stress(r: Runner, seeds: tuple[int, ...]) -> SuiteResult:
+    """Table stress: the surge and 24 h variants of each stress scenario."""
+    header = ["setting", "method", "ATT (s)", "AWT (s)", "oscillation", "TTC P10 (s)", "paper"]
+    body, rows = [], []
+    b = r.budget
+    for scenario in r.scenarios.stress:
+        scorer = r.scorer(scenario)
+        policies = {
+            "MAPPO ext": [r.train(scenario, s, ["reward=ext"]) for s in seeds],
+            "MAPPO c2t": [r.train(scenario, s, _c2t(scorer)) for s in seeds],
+        }
+        for setting, seconds in (("surge", b.surge_seconds), ("24h", b.day_seconds)):
+            variant = f"{scenario}_{setting}"
+            methods = {
+                "FixedTime": [r.controller("fixedtime", variant, seconds)],
+                "MaxPressure": [r.controller("maxpressure", variant, seconds)],
+            }
+            for label, runs in policies.items():
+                methods[label] = [r.policy_eval(run, variant, seconds) for run in runs]
+            for label, runs in methods.items():
+                v = _rows_mean(runs)
+                paper = PAPER_STRESS.get((setting, label))
+                body.append(
+                    [
+                        f"{variant} ({seconds:g} s)",
+                        label,
+                        _cell(v["att"]),
+                        _cell(v["awt"]),
+                        _cell(v["oscillation"]),
+                        _cell(v["ttc_p10"]),
+                        " / ".join(f"{x:g}" for x in paper) if paper else "",
+                    ]
+                )
+                rows.append({"setting": variant, "method": label, "runs": runs, "paper": paper})
+    return SuiteResult("stress", [_table(header, body)], rows)
+
+
+def suite_ablation(r: Runner, seeds: tuple[int, ...]) -> SuiteResult:
+    """Figure ablation_bars: the C2T reward with one part removed at a time."""
+    scenario = r.scenarios.ablation
+    scorer = r.scorer(scenario)
+    keys = ("att", "awt", "ttc_p10", "harsh_brakes_per_km", "oscillation")
+    header = ["arm", *(HEAD[k] for k in keys)]
+    body, rows = [], []
+    arms = {"MAPPO ext": ["reward=ext"]}
+    arms.update(
+        {
+            label: [*over[:1], f"reward.scorer={scorer.scorer_path}", *over[1:]]
+            for label, over in ABLATIONS.items()
+        }
+    )
+    for label, reward in arms.items():
+        runs = [r.train(scenario, s, reward)["eval"] for s in seeds]
+        v = _rows_mean(runs, keys)
+        body.append([label, *(_cell(v[k]) for k in keys)])
+        rows.append({"arm": label, "runs": runs})
+    figure = r.out / "ablation.png"
+    plot_bars(rows, keys[:3], figure, f"C2T ablation on {scenario} ({len(seeds)} seeds)")
+    return SuiteResult("ablation", [_table(header, body)], rows, [figure])
+
+
+def suite_captions(r: Runner, seeds: tuple[int, ...]) -> SuiteResult:
+    """Table caption_ablation: scorer variants, offline agreement and downstream control."""
+    scenario = r.scenarios.captions
+    header = ["model", "AUC", "Spearman", "ATT (s)", "AWT (s)", "paper AUC/Spearman/ATT/AWT"]
+    body, rows = [], []
+    for label, options in CAPTION_ARMS.items():
+        scorer = r.scorer(scenario, options)
+        runs = [r.train(scenario, s, _c2t(scorer))["eval"] for s in seeds]
+        v = _rows_mean(runs, ("att", "awt"))
+        auc, rho = scorer.metrics.get("val_auc"), scorer.metrics.get("val_spearman")
+        paper = PAPER_CAPTIONS.get(label)
+        body.append(
+            [
+                label,
+                "n/a" if auc is None else f"{auc:.3f}",
+                "n/a" if rho is None else f"{rho:.3f}",
+                _cell(v["att"]),
+                _cell(v["awt"]),
+                " / ".join(f"{x:g}" for x in paper) if paper else "",
+            ]
+        )
+        rows.append({"model": label, "options": options, "auc": auc, "spearman": rho, "runs": runs})
+    note = [
+        "Offline figures on the held-out pairs of the scorer's own fit; downstream runs use the "
+        "full C2T reward (`reward=c2t`) with each scorer. The default scorer is the fusion "
+        "model on full captions, so the Fusion row repeats C2T (full): the paper does not say "
+        "what else tells its two rows apart."
+    ]
+    return SuiteResult("captions", [note, _table(header, body)], rows)
+
+
+def suite_curves(r: Runner, seeds: tuple[int, ...]) -> SuiteResult:
+    """Figure curves: ATT and TTC P10 against frames for ext and c2t (the main suite's runs)."""
+    body, rows, figures = [], [], []
+    for scenario in r.scenarios.main:
+        scorer = r.scorer(scenario)
+        curves = {
+            "ext": [r.train(scenario, s, ["reward=ext"])["history"] for s in seeds],
+            "c2t": [r.train(scenario, s, _c2t(scorer))["history"] for s in seeds],
+        }
+        figure = r.out / f"curves_{scenario}.png"
+        plot_curves(curves, figure, f"{scenario}: evaluation during training ({len(seeds)} seeds)")
+        figures.append(figure)
+        for reward, histories in curves.items():
+            points = [[h for h in hist if h.get("eval/att") is not None] for hist in histories]
+            last = [p[-1] for p in points if p]
+            body.append(
+                [
+                    scenario,
+                    reward,
+                    str(len(points[0]) if points else 0),
+                    _cell([x.get("eval/att") for x in last]),
+                    _cell([x.get("eval/ttc_p10") for x in last]),
+                ]
+            )
+            rows.append({"scenario": scenario, "reward": reward, "points": points})
+    header = ["scenario", "reward", "evaluations", "final ATT (s)", "final TTC P10 (s)"]
+    return SuiteResult("curves", [_table(header, body)], rows, figures)
+
+
+SUITE_FUNCS = {
+    "main": suite_main,
+    "scale": suite_scale,
+    "transfer": suite_transfer,
+    "stress": suite_stress,
+    "ablation": suite_ablation,
+    "captions": suite_captions,
+    "curves": suite_curves,
+}
+
+
+# ----------------------------------------------------------------------------- figures
+def plot_bars(rows: list[dict], keys: tuple[str, ...], path: Path, title: str) -> None:
+    """One panel per metric, a bar per arm with the std over seeds as its error bar."""
+    import matplotlib
+
+    matplotlib.use("Agg")
+    import matplotlib.pyplot as plt
+
+    fig, axes = plt.subplots(1, len(keys), figsize=(4.2 * len(keys), 3.6))
+    labels = [row["arm"] for row in rows]
+    for ax, key in zip(axes, keys, strict=True):
+        stats = [mean_std([run.get(key) for run in row["runs"]]) for row in rows]
+        ax.bar(range(len(rows)), [m for m, _ in stats], yerr=[s for _, s in stats], capsize=3)
+        ax.set_xticks(range(len(rows)), labels, rotation=40, ha="right", fontsize=8)
+        ax.set_title(HEAD.get(key, key))
+        finite = [m for m, _ in stats if not math.isnan(m)]
+        if finite:
+            lo, hi = min(finite), max(finite)
+            pad = (hi - lo) * 0.5 or abs(hi) * 0.05 or 1.0
+            ax.set_ylim(max(0.0, lo - pad), hi + pad)
+    fig.suptitle(title)
+    fig.tight_layout()
+    fig.savefig(path, dpi=110)
+    plt.close(fig)
+
+
+def plot_curves(curves: dict[str, list[list[dict]]], path: Path, title: str) -> None:
+    """ATT and TTC P10 against frames: the mean over seeds and their range, per reward."""
+    import matplotlib
+
+    matplotlib.use("Agg")
+    import matplotlib.pyplot as plt
+    import numpy as np
+
+    fig, axes = plt.subplots(1, 2, figsize=(10, 3.6))
+    panels = (("eval/att", "ATT (s)"), ("eval/ttc_p10", "TTC P10 (s)"))
+    for ax, (key, label) in zip(axes, panels, strict=True):
+        for reward, histories in curves.items():
+            series = [
+                [(h["frames"], h[key]) for h in hist if h.get(key) is not None]
+                for hist in histories
+            ]
+            n = min((len(s) for s in series), default=0)
+            if n == 0:
+                continue
+            frames = np.array([x for x, _ in series[0][:n]], dtype=float)
+            values = np.array([[y for _, y in s[:n]] for s in series], dtype=float)
+            ax.plot(frames, values.mean(axis=0), marker="o", ms=3, label=f"MAPPO {reward}")
+            ax.fill_between(frames, values.min(axis=0), values.max(axis=0), alpha=0.2)
+        ax.set_xlabel("frames")
+        ax.set_ylabel(label)
+        ax.grid(alpha=0.3)
+        ax.legend(fontsize=8)
+    fig.suptitle(title)
+    fig.tight_layout()
+    fig.savefig(path, dpi=110)
+    plt.close(fig)
+
+
+# ----------------------------------------------------------------------------- main
+def run_suites(
+    suites: list[str],
+    *,
+    budget: str = "quick",
+    out: str | Path = "outputs/paper_suite",
+    seeds: tuple[int, ...] | None = None,
+    write: bool | None = None,
+    progress: bool = False,
+    rl_baselines: bool = True,
+    main_scenarios: tuple[str, ...] | None = None,
+    log=print,
+) -> dict[str, SuiteResult]:
+    """Run the named suites (``all`` for every one) and write their tables; returns them."""
+    if "all" in suites:
+        suites = list(SUITES)
+    bad = [s for s in suites if s not in SUITE_FUNCS]
+    if bad:
+        raise SuiteError(f"--suite: unknown {', '.join(bad)}; expected all or {', '.join(SUITES)}")
+    if budget not in BUDGETS:
+        raise SuiteError(f"--budget must be one of {', '.join(BUDGETS)}, got {budget!r}")
+    write = budget == "paper" if write is None else write
+    out = Path(out).resolve()
+    runner = Runner(
+        out,
+        budget,
+        progress=progress,
+        log=log,
+        rl_baselines=rl_baselines,
+        main_scenarios=main_scenarios,
+    )
+    seeds = tuple(seeds) if seeds else runner.budget.seeds
+    results = {}
+    for name in suites:
+        t0 = time.perf_counter()
+        first = len(runner.runs)
+        result = SUITE_FUNCS[name](runner, seeds)
+        wall = time.perf_counter() - t0
+        runs = runner.runs[first:]
+        meta = run_meta(
+            suite=name,
+            budget=budget,
+            budget_settings=asdict(runner.budget),
+            seeds=list(seeds),
+            wall_seconds=round(wall, 1),
+            code=runner.code_all,
+        )
+        timing = _table(
+            ["run", "kind", "wall (s)", "from the cache"],
+            [[x.name, x.kind, f"{x.seconds:.1f}", "yes" if x.cached else "no"] for x in runs],
+        )
+        tables = [*result.tables, timing]
+        text = "\n\n".join("\n".join(t) for t in tables)
+        (out / f"{name}.md").write_text(
+            f"# {name} (budget {budget}, seeds {list(seeds)})\n\n{text}\n"
+        )
+        payload = {**meta, "rows": result.rows, "runs": [asdict(x) for x in runs]}
+        (out / f"{name}.json").write_text(json.dumps(payload, indent=2, default=str))
+        log(f"\n== {name}: {wall:.0f} s; {out / (name + '.md')}\n{text}")
+        if write:
+            write_results(f"paper_suite_{name}", meta, result.rows)
+            note = f"paper_suite --suite {name} --budget {budget}, seeds {list(seeds)}"
+            append_block(f"paper_suite {name}", meta, tables, note)
+        results[name] = result
+    return results
+
+
+def main(argv: list[str] | None = None) -> int:
+    """The command line (see the module docstring)."""
+    sys.path.insert(0, str(ROOT))
+    parser = argparse.ArgumentParser(
+        description=__doc__, formatter_class=argparse.RawDescriptionHelpFormatter
+    )
+    parser.add_argument(
+        "--suite",
+        nargs="+",
+        default=["all"],
+        help=f"all, or any of: {', '.join(SUITES)} (default all)",
+    )
+    parser.add_argument("--budget", default="quick", choices=sorted(BUDGETS))
+    parser.add_argument("--seeds", nargs="+", type=int, help="training seeds (default: budget's)")
+    parser.add_argument("--out", default="outputs/paper_suite", help="cache and tables folder")
+    write = parser.add_mutually_exclusive_group()
+    write.add_argument("--write", action="store_true", help="RESULTS.md block even when quick")
+    write.add_argument("--no-write", action="store_true", help="no RESULTS.md block")
+    parser.add_argument("--progress", action="store_true", help="progress bars of each training")
+    parser.add_argument(
+        "--main-scenarios",
+        nargs="+",
+        help="the main and curves suites' scenarios (default: budget's)",
+    )
+    parser.add_argument(
+        "--no-rl-baselines", action="store_true", help="leave out recipes.dqn's baselines"
+    )
+    args = parser.parse_args(argv)
+    try:
+        run_suites(
+            args.suite,
+            budget=args.budget,
+            out=args.out,
+            seeds=tuple(args.seeds) if args.seeds else None,
+            write=True if args.write else (False if args.no_write else None),
+            progress=args.progress,
+            rl_baselines=not args.no_rl_baselines,
+            main_scenarios=tuple(args.main_scenarios) if args.main_scenarios else None,
+        )
+    except SuiteError as exc:
+        parser.error(str(exc))
+    return 0
+
+
+if __name__ == "__main__":
+    raise SystemExit(main())

@@ -1,0 +1,95 @@
+"""``benchmarks/paper_suite.py --budget quick``: every suite runs and writes its tables, and a
+rerun takes every run from the cache."""
+
+from __future__ import annotations
+
+import json
+import sys
+from pathlib import Path
+
+import pytest
+
+BENCH = Path(__file__).resolve().parents[2] / "benchmarks"
+sys.path.insert(0, str(BENCH))
+
+import paper_suite  # noqa: E402
+
+
+def _header(table: list[str]) -> list[str]:
+    return [c.strip() for c in table[0].strip("|").split("|")]
+
+
+def _column(table: list[str], k: int) -> list[str]:
+    return [row.strip("|").split("|")[k].strip() for row in table[2:]]
+
+
+@pytest.fixture(scope="module")
+def quick(tmp_path_factory):
+    out = tmp_path_factory.mktemp("suite")
+    logs: list[str] = []
+    results = paper_suite.run_suites(["all"], budget="quick", out=out, write=False, log=logs.append)
+    return out, results
+
+
+def test_every_suite_writes_its_tables_and_figures(quick):
+    out, results = quick
+    assert list(results) == list(paper_suite.SUITES)
+    for name in paper_suite.SUITES:
+        md = (out / f"{name}.md").read_text()
+        data = json.loads((out / f"{name}.json").read_text())
+        assert data["suite"] == name and data["budget"] == "quick" and data["rows"]
+        assert "| run | kind | wall (s) | from the cache |" in md
+        for fig in results[name].figures:
+            assert fig.exists() and fig.stat().st_size > 5000
+
+    main = results["main"].tables[0]
+    assert _header(main)[:3] == ["scenario", "method", "ATT (s)"]
+    assert "stops/veh" in _header(main) and "speed var" in _header(main)
+    methods = _column(main, 1)
+    assert methods[:4] == list(paper_suite.CONTROLLERS)
+    assert methods[-2:] == ["MAPPO ext", "MAPPO c2t"]
+    for row in main[2:]:  # every metric is a number (a quick run still measures everything)
+        cells = [c.strip() for c in row.strip("|").split("|")][2:-1]
+        assert all(c != "n/a" for c in cells), row
+
+    ablation = results["ablation"].tables[0]
+    assert _column(ablation, 0) == ["MAPPO ext", *paper_suite.ABLATIONS]
+    captions = results["captions"].tables[-1]
+    assert _column(captions, 0) == list(paper_suite.CAPTION_ARMS)
+    aucs = [float(x) for x in _column(captions, 1)]
+    assert all(0.0 <= a <= 1.0 for a in aucs)
+    transfer = results["transfer"].tables[-1]
+    paper_rows = list(paper_suite.PAPER_TRANSFER)
+    assert _column(transfer, 0) == [*paper_rows[:2], "C2T target scorer", *paper_rows[2:]]
+    stress = results["stress"].tables[0]
+    assert sorted(set(_column(stress, 0))) == ["grid_3x4_24h (1800 s)", "grid_3x4_surge (1500 s)"]
+    assert _column(stress, 1)[:4] == ["FixedTime", "MaxPressure", "MAPPO ext", "MAPPO c2t"]
+    scale = results["scale"].tables[0]
+    assert _column(scale, 0) == ["grid_4x4"] * 5
+    assert [m.split(" (")[0] for m in _column(scale, 1)][:3] == [
+        "MaxPressure",
+        "MAPPO ext",
+        "MAPPO c2t",
+    ]
+    curves = results["curves"].tables[0]
+    assert _column(curves, 1) == ["ext", "c2t"]
+    assert all(int(n) >= 2 for n in _column(curves, 2))
+
+
+def test_a_rerun_takes_every_run_from_the_cache(quick):
+    out, first = quick
+    again = paper_suite.run_suites(
+        ["main", "ablation"], budget="quick", out=out, write=False, log=lambda m: None
+    )
+    assert again["main"].tables == first["main"].tables
+    assert again["ablation"].tables == first["ablation"].tables
+    data = json.loads((out / "ablation.json").read_text())
+    ran = [r for r in data["runs"] if r["kind"] != "scorer"]
+    assert ran and all(r["cached"] for r in ran)
+
+
+def test_bad_suite_and_budget_are_named():
+    with pytest.raises(paper_suite.SuiteError, match="--suite: unknown nope"):
+        paper_suite.run_suites(["nope"], budget="quick", out="unused")
+    with pytest.raises(paper_suite.SuiteError, match="--budget must be one of"):
+        paper_suite.run_suites(["main"], budget="huge", out="unused")
