@@ -110,6 +110,8 @@ examples:
   c2t simulate --scenario jinan_1 --controller maxpressure --protocol llmlight  # LLMLight Table 2
   c2t simulate --scenario jinan_1 --controller advanced_maxpressure --protocol llmlight
   c2t simulate --roadnet roadnet.json --flow flow.json --controller random --seed 3
+  c2t simulate --scenario grid_3x4 --controller llm --seconds 300 \\
+      --controller-option model=my-model.gguf --controller-option cache=llm.sqlite
   c2t scenarios
   c2t generate --scenario grid_3x4 --out scenarios/
 
@@ -151,6 +153,11 @@ def build_parser() -> argparse.ArgumentParser:
             "  c2t simulate --scenario grid_3x4 --controller maxpressure\n"
             "  c2t simulate --scenario jinan_1 --yellow 3 --all-red 0 --json out.json\n"
             "  c2t simulate --roadnet roadnet.json --flow flow.json --seconds 600 --quiet\n"
+            "  c2t simulate --scenario grid_3x4 --controller llm --seconds 300 \\\n"
+            "      --controller-option backend=openai --controller-option model=NAME \\\n"
+            "      --controller-option url=http://127.0.0.1:8000/v1 \\\n"
+            "      --controller-option cache=llm.sqlite\n"
+            "  (llm: in process by default, with model=PATH.gguf; see README 'LLM controller')\n"
         ),
         formatter_class=argparse.RawDescriptionHelpFormatter,
     )
@@ -169,7 +176,19 @@ def build_parser() -> argparse.ArgumentParser:
         default="fixedtime",
         metavar="NAME",
         help="fixedtime (phases in turn), maxpressure, efficient_maxpressure, "
-        "advanced_maxpressure or random (default: %(default)s)",
+        "advanced_maxpressure, random, or one an installed package adds (llm: the LLM "
+        "controller of c2t_reward) (default: %(default)s)",
+    )
+    sim.add_argument(
+        "--controller-option",
+        action="append",
+        default=[],
+        metavar="KEY=VALUE",
+        help="an option of the controller, repeatable; VALUE reads as a number, true/false, "
+        "none, or text. llm: backend=llama_cpp|openai, model=PATH.gguf|PACKAGE|NAME, url=URL "
+        "(openai), cache=FILE.sqlite (answers kept, reruns ask nothing), fallback=keep|"
+        "maxpressure, temperature, max_tokens, prompt=NAME|FILE, endpoint=chat|completions; "
+        "maxpressure: counts=waiting, ...",
     )
     sim.add_argument(
         "--seconds",
@@ -359,6 +378,32 @@ def _resolve_timing(args: argparse.Namespace, dt: float, fixed=None):
     return SignalTiming(**values)
 
 
+def _controller_options(pairs: list[str]) -> dict[str, Any]:
+    """``--controller-option KEY=VALUE`` pairs as keyword arguments (later ones win)."""
+    options: dict[str, Any] = {}
+    for pair in pairs:
+        key, sep, text = pair.partition("=")
+        key = key.strip().replace("-", "_")
+        if not sep or not key.isidentifier():
+            raise ConfigError(
+                f"--controller-option {pair!r}: expected KEY=VALUE, e.g. backend=openai"
+            )
+        value: Any = text
+        if text.lower() in ("true", "false"):
+            value = text.lower() == "true"
+        elif text.lower() in ("none", "null"):
+            value = None
+        else:
+            for kind in (int, float):
+                try:
+                    value = kind(text)
+                    break
+                except ValueError:
+                    continue
+        options[key] = value
+    return options
+
+
 def _resolve_scenario(args: argparse.Namespace):
     from c2t_env.scenarios import get_scenario
 
@@ -451,6 +496,7 @@ def cmd_simulate(args: argparse.Namespace) -> int:
     protocol = get_protocol(args.protocol)
     name = args.controller.lower()
     options = {"seed": args.seed} if name == "random" else {}
+    options |= _controller_options(args.controller_option)
     controller = protocol.controller(name, **options)
     if protocol.name == "default":
         timing = _resolve_timing(args, dt)
@@ -509,6 +555,8 @@ def cmd_simulate(args: argparse.Namespace) -> int:
         run_protocol(engine, controller, protocol, args.seconds, recorder, progress=bar.update)
         wall = time.perf_counter() - start
 
+    report = getattr(controller, "report", None)  # a plugin's own counts (llm: its fallbacks)
+    report = report() if callable(report) else None
     metrics = {key: _plain(value) for key, value in network_metrics(engine, recorder).items()}
     metrics["compile_s"] = compile_s
     metrics["wall_time_s"] = wall
@@ -520,6 +568,7 @@ def cmd_simulate(args: argparse.Namespace) -> int:
         "roadnet": args.roadnet,
         "flow": args.flow,
         "controller": controller.name,
+        "controller_options": options,
         "seed": args.seed,
         "dt": engine.dt,
         "timing": {
@@ -544,6 +593,9 @@ def cmd_simulate(args: argparse.Namespace) -> int:
     )
     title = f"{scenario.name} · {controller.name} · {args.seconds:g} s"
     _console().print(metrics_table(metrics, title, caption))
+    if report is not None:
+        settings["controller_report"] = report
+        print(f"{controller.name}: " + ", ".join(f"{k} {v}" for k, v in report.items()))
 
     if args.json is not None:
         path = Path(args.json)

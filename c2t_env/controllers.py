@@ -26,9 +26,11 @@ seconds, a change's yellow and all-red inside the interval.
 
 from __future__ import annotations
 
+import inspect
 import itertools
 import math
 from collections.abc import Callable
+from importlib.metadata import EntryPoint
 from typing import Protocol
 
 import numpy as np
@@ -347,14 +349,85 @@ CONTROLLERS: dict[str, Callable[..., Controller]] = {
 }
 
 
-def make_controller(name: str, **kwargs) -> Controller:
-    """A controller by name (``random``, ``fixedtime``, ``maxpressure``,
-    ``efficient_maxpressure``, ``advanced_maxpressure``)."""
+#: Entry-point group of the controllers other packages add (``llm``, from ``c2t_reward``).
+CONTROLLER_ENTRY_POINTS = "c2t.controllers"
+
+
+def plugin_controllers() -> dict[str, EntryPoint]:
+    """The controllers other installed packages declare, by lower-case name (not loaded).
+
+    A package adds a controller with an entry point in the :data:`CONTROLLER_ENTRY_POINTS`
+    group whose target is the controller's class or factory, e.g. in its pyproject.toml::
+
+        [project.entry-points."c2t.controllers"]
+        llm = "c2t_reward.control.llm:LLMController"
+
+    ``c2t_env`` never imports such a package itself; a name is loaded only when it is asked for.
+    The built-in names (:data:`CONTROLLERS`) cannot be overridden.
+    """
+    from importlib.metadata import entry_points
+
+    found: dict[str, EntryPoint] = {}
+    for ep in entry_points(group=CONTROLLER_ENTRY_POINTS):
+        found.setdefault(ep.name.lower(), ep)
+    return {name: ep for name, ep in found.items() if name not in CONTROLLERS}
+
+
+def controller_names() -> list[str]:
+    """Every controller name :func:`make_controller` accepts: the built-ins, then plugins."""
+    return [*CONTROLLERS, *sorted(plugin_controllers())]
+
+
+def _factory(name: str) -> Callable[..., Controller]:
+    key = name.lower()
+    if key in CONTROLLERS:
+        return CONTROLLERS[key]
+    ep = plugin_controllers().get(key)
+    if ep is None:
+        valid = ", ".join(controller_names())
+        raise ConfigError(f"unknown controller {name!r}; valid: {valid}")
     try:
-        factory = CONTROLLERS[name.lower()]
-    except KeyError:
-        valid = ", ".join(CONTROLLERS)
-        raise ConfigError(f"unknown controller {name!r}; valid: {valid}") from None
+        return ep.load()
+    except ImportError as exc:
+        raise ConfigError(
+            f"controller {name!r} comes from {ep.value} (entry point group "
+            f"{CONTROLLER_ENTRY_POINTS!r}), which cannot be imported: {exc}; install the package "
+            "that provides it"
+        ) from None
+
+
+def _check_options(name: str, factory: Callable[..., Controller], options: dict) -> None:
+    """A clear error for an option the controller does not take (before building it)."""
+    try:
+        params = inspect.signature(factory).parameters
+    except (TypeError, ValueError):  # no signature to read: let the factory judge
+        return
+    if any(p.kind is inspect.Parameter.VAR_KEYWORD for p in params.values()):
+        return
+    takes = [
+        p.name
+        for p in params.values()
+        if p.kind in (inspect.Parameter.POSITIONAL_OR_KEYWORD, inspect.Parameter.KEYWORD_ONLY)
+    ]
+    unknown = [key for key in options if key not in takes]
+    if unknown:
+        raise ConfigError(
+            f"controller {name!r} takes no option {', '.join(map(repr, unknown))}; its options: "
+            f"{', '.join(takes) or 'none'}"
+        )
+
+
+def make_controller(name: str, **kwargs) -> Controller:
+    """A controller by name: a built-in (``random``, ``fixedtime``, ``maxpressure``,
+    ``efficient_maxpressure``, ``advanced_maxpressure``) or one another package declares in the
+    ``c2t.controllers`` entry-point group (``llm``, see :func:`plugin_controllers`).
+
+    Raises:
+        ConfigError: An unknown name (the valid ones listed), a plugin that cannot be imported,
+            or an option the controller does not take (its options listed).
+    """
+    factory = _factory(name)
+    _check_options(name, factory, kwargs)
     return factory(**kwargs)
 
 

@@ -18,6 +18,8 @@ contract       :mod:`~c2t_reward.records`: the record protocol every stage reads
 3  shape       :mod:`~c2t_reward.shape.wrapper` (safety mask, mix, C2TReward, RewardMix),
                :mod:`~c2t_reward.shape.normalize`, :mod:`~c2t_reward.shape.schedules`,
                :mod:`~c2t_reward.shape.adapters` (sumo-rl)
+control        :mod:`~c2t_reward.control.llm` (the LLMLight-style LLM controller,
+               ``controller=llm``), :mod:`~c2t_reward.control.cache` (its SQLite answer cache)
 commands       :mod:`~c2t_reward.cli.reward` (collect, label), :mod:`~c2t_reward.cli.scorer`
                (fit-scorer, eval-scorer)
 =============  =================================================================================

@@ -10,15 +10,10 @@ from __future__ import annotations
 
 import contextlib
 import json
-import os
 import random
 import socket
-import subprocess
-import sys
 import threading
 import time
-import urllib.error
-import urllib.request
 from collections.abc import Iterator
 from http.server import BaseHTTPRequestHandler, ThreadingHTTPServer
 from pathlib import Path
@@ -85,11 +80,7 @@ CLEAR_PAIRS = [
     (_caption(0, 2.1, 0, 9.0), _caption(12, 64.7, 4, 1.4)),
 ]
 N_CTX = 512
-SERVER_MODEL = "gemma3-270m"
-SERVER_READY_S = 90.0
-# The server and the in-process judge share the cores: one half each (llama.cpp's threads
-# spin-wait, so oversubscribing the cores is much slower).
-THREADS = max((os.cpu_count() or 2) // 2, 1)
+SERVER_MODEL = "gemma3-270m"  # the alias and context of tests/reward/conftest.py's server
 
 
 # -- Registry and prompt helpers (no model) ------------------------------------------------------
@@ -179,11 +170,6 @@ def test_unknown_model_package_is_a_clear_error() -> None:
 
 
 # -- llama.cpp in process ------------------------------------------------------------------------
-
-
-@pytest.fixture(scope="module")
-def model_path() -> Path:
-    return locate_model_package(DEFAULT_MODEL_PACKAGE)
 
 
 @pytest.fixture(scope="module")
@@ -324,43 +310,9 @@ def _free_port() -> int:
 
 
 @pytest.fixture(scope="module")
-def server_url(model_path: Path, tmp_path_factory: pytest.TempPathFactory) -> Iterator[str]:
-    port = _free_port()
-    log_path = tmp_path_factory.mktemp("llama_server") / "server.log"
-    command = [
-        sys.executable, "-m", "llama_cpp.server",
-        "--model", str(model_path), "--model_alias", SERVER_MODEL, "--chat_format", "gemma",
-        "--host", "127.0.0.1", "--port", str(port),
-        "--n_ctx", str(N_CTX), "--n_threads", str(THREADS), "--n_threads_batch", str(THREADS),
-    ]  # fmt: skip
-    with log_path.open("wb") as log:
-        process = subprocess.Popen(command, stdout=log, stderr=subprocess.STDOUT)
-    base_url = f"http://127.0.0.1:{port}/v1"
-    try:
-        deadline = time.monotonic() + SERVER_READY_S
-        while True:
-            if process.poll() is not None:
-                pytest.fail(f"llama_cpp.server exited early:\n{log_path.read_text()[-3000:]}")
-            try:
-                with urllib.request.urlopen(f"{base_url}/models", timeout=2) as response:
-                    if response.status == 200:
-                        break
-            except (urllib.error.URLError, ConnectionError, TimeoutError):
-                pass
-            if time.monotonic() > deadline:
-                pytest.fail(
-                    f"llama_cpp.server not ready after {SERVER_READY_S} s:\n"
-                    f"{log_path.read_text()[-3000:]}"
-                )
-            time.sleep(0.2)  # polling for readiness, not timing
-        yield base_url
-    finally:
-        process.terminate()
-        try:
-            process.wait(timeout=10)
-        except subprocess.TimeoutExpired:
-            process.kill()
-            process.wait(timeout=10)
+def server_url(llama_server) -> str:  # tests/reward/conftest.py
+    assert (llama_server.model, llama_server.n_ctx) == (SERVER_MODEL, N_CTX)
+    return llama_server.url
 
 
 def test_openai_judge_answers_through_the_chat_endpoint(server_url: str) -> None:

@@ -36,5 +36,26 @@ class Judge(ABC):
         """Judge several pairs (judges with batching or concurrency override this)."""
         return [self.judge(prompt, a, b) for a, b in pairs]
 
+    def complete_many(
+        self,
+        texts: Sequence[str],
+        *,
+        max_tokens: int,
+        stop: Sequence[str] = (),
+        answer_cue: str = "",
+    ) -> list[str]:
+        """Generate a reply to each text (the LLM back ends; used by the LLM controller).
+
+        Args:
+            texts: Prompts, each sent as one user turn (chat) or as plain text.
+            max_tokens: Most tokens generated per reply.
+            stop: Strings that end a reply (not included in it).
+            answer_cue: Text that starts the reply (pre-filled; not included in it).
+
+        Raises:
+            NotImplementedError: The judge has no model that writes text (the rubric).
+        """
+        raise NotImplementedError(f"the {self.name} judge does not generate text")
+
     def close(self) -> None:  # noqa: B027 - optional hook, most judges hold nothing
         """Release resources (models, connections)."""

@@ -230,6 +230,58 @@ class LlamaCppJudge(Judge):
         """Judge pairs one after another; the prompt's prefix is evaluated once for all."""
         return [self.judge(prompt, a, b) for a, b in pairs]
 
+    def complete_many(
+        self,
+        texts: Sequence[str],
+        *,
+        max_tokens: int,
+        stop: Sequence[str] = (),
+        answer_cue: str = "",
+    ) -> list[str]:
+        """Generate a reply to each text, one after another (one llama context).
+
+        The text is one user turn of the chat template (chat format) or the plain text, then
+        ``answer_cue`` (a pre-filled start of the reply). At temperature 0 decoding is greedy;
+        above it each reply is drawn with a seed made from the judge's seed and the text, so
+        replies do not depend on call order. llama.cpp keeps the longest common prefix of
+        consecutive prompts in its KV cache, so texts that share their opening are cheap.
+
+        Raises:
+            JudgeConfigError: ``max_tokens`` < 1, or a prompt and its reply do not fit ``n_ctx``.
+        """
+        if max_tokens < 1:
+            raise JudgeConfigError(f"llama_cpp judge max_tokens: expected >= 1, got {max_tokens}")
+        return [self._complete_one(text, max_tokens, list(stop), answer_cue) for text in texts]
+
+    def _complete_one(self, text: str, max_tokens: int, stop: list[str], cue: str) -> str:
+        with self._lock:
+            llm = self._require_llm()
+            if self._chat_formatter is None:
+                tokens = self._tokenize(text + cue, special=False, add_bos=True)
+            else:
+                rendered = self._chat_formatter(messages=[{"role": "user", "content": text}])
+                tokens = self._tokenize(
+                    rendered.prompt + cue, special=True, add_bos=not rendered.added_special
+                )
+            if len(tokens) + max_tokens > llm.n_ctx():
+                raise JudgeConfigError(
+                    f"llama_cpp judge: the prompt takes {len(tokens)} tokens and the reply up to "
+                    f"{max_tokens}, more than n_ctx={llm.n_ctx()}; raise n_ctx or max_tokens less"
+                )
+            seed = self.seed
+            if self.temperature > 0.0:
+                key = "\0".join((str(self.seed), text, cue)).encode()
+                seed = int.from_bytes(hashlib.sha256(key).digest()[:4], "little") >> 1
+            reply = llm.create_completion(
+                tokens,
+                max_tokens=max_tokens,
+                temperature=self.temperature,
+                top_p=self.top_p,
+                seed=seed,
+                stop=stop,
+            )
+        return str(reply["choices"][0]["text"])
+
     def close(self) -> None:
         """Free the model and its context."""
         llm, self._llm = self._llm, None

@@ -211,6 +211,76 @@ class OpenAIJudge(Judge):
         finally:
             pool.shutdown(wait=True)
 
+    def complete_many(
+        self,
+        texts: Sequence[str],
+        *,
+        max_tokens: int,
+        stop: Sequence[str] = (),
+        answer_cue: str = "",
+    ) -> list[str]:
+        """Generate a reply to each text, up to ``concurrency`` requests in flight, in order.
+
+        Chat endpoint: the text is one user message (``answer_cue`` must be empty: a chat
+        reply cannot be pre-filled portably). Completions endpoint: the text plus
+        ``answer_cue`` is the prompt. Sent with the judge's temperature, top-p and seed, and
+        ``stop``; retried and reported as :meth:`judge` requests are.
+
+        Raises:
+            JudgeConfigError: ``max_tokens`` < 1, or a cue with the chat endpoint.
+            JudgeServerError: The server failed (see the module docstring).
+        """
+        if max_tokens < 1:
+            raise JudgeConfigError(f"openai judge max_tokens: expected >= 1, got {max_tokens}")
+        if answer_cue and self.endpoint == "chat":
+            raise JudgeConfigError(
+                "openai judge: a pre-filled answer cue needs endpoint='completions'"
+            )
+
+        def one(text: str) -> str:
+            body: dict[str, Any] = {"model": self.model}
+            if self.endpoint == "chat":
+                body["messages"] = [{"role": "user", "content": text}]
+            else:
+                body["prompt"] = text + answer_cue
+            body |= {
+                "max_tokens": int(max_tokens),
+                "temperature": self.temperature,
+                "top_p": self.top_p,
+                "seed": self.seed,
+                "n": 1,
+                "stream": False,
+            }
+            if stop:
+                body["stop"] = list(stop)
+            return self._reply_text(self._post(body))
+
+        if len(texts) <= 1 or self.concurrency == 1:
+            return [one(text) for text in texts]
+        pool = ThreadPoolExecutor(max_workers=min(self.concurrency, len(texts)))
+        try:
+            return list(pool.map(one, texts))
+        except BaseException:
+            pool.shutdown(wait=True, cancel_futures=True)
+            raise
+        finally:
+            pool.shutdown(wait=True)
+
+    def _reply_text(self, reply: dict[str, Any]) -> str:
+        """The text of a reply's first choice (chat ``message.content`` or completions
+        ``text``)."""
+        try:
+            choice = reply["choices"][0]
+            if self.endpoint == "chat":
+                return str((choice.get("message") or {}).get("content") or "")
+            return str(choice.get("text") or "")
+        except (KeyError, IndexError, TypeError, AttributeError) as exc:
+            raise JudgeServerError(
+                f"openai judge: {self.url} sent a reply without choices[0] "
+                f"{'message' if self.endpoint == 'chat' else 'text'}: {json.dumps(reply)[:200]}",
+                url=self.url,
+            ) from exc
+
     # -- One request -----------------------------------------------------------------------------
 
     def _complete(self, text: str) -> dict[str, Any]:
