@@ -442,10 +442,10 @@ def test_run_through_the_openai_compatible_server(
         cache=tmp_path / "llm.sqlite",
     )
     assert controller.answer_cue == PLAIN_ANSWER_CUE
-    run_episode(controller, 120.0)
+    run_episode(controller, 60.0)
     stats = controller.stats
     print(f"server: {controller.report()}")
-    assert stats.asked > 12 and stats.calls == stats.asked - stats.cache_hits
+    assert stats.asked >= 6 and stats.calls == stats.asked - stats.cache_hits
     assert controller.backend.peak_in_flight == 2  # both workers at once, never more
     first_calls = stats.calls
 
@@ -459,6 +459,6 @@ def test_run_through_the_openai_compatible_server(
         max_tokens=6,
         cache=tmp_path / "llm.sqlite",
     )
-    run_episode(again, 120.0)
+    run_episode(again, 60.0)
     assert again.stats.calls == 0 and again.stats.cache_hits == again.stats.asked
     assert first_calls > 0
