@@ -568,7 +568,11 @@ def cmd_simulate(args: argparse.Namespace) -> int:
         "roadnet": args.roadnet,
         "flow": args.flow,
         "controller": controller.name,
-        "controller_options": options,
+        # secrets (api_key=...) are not written to the JSON
+        "controller_options": {
+            k: "<hidden>" if any(w in k for w in ("key", "token", "secret")) else v
+            for k, v in options.items()
+        },
         "seed": args.seed,
         "dt": engine.dt,
         "timing": {

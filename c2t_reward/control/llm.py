@@ -47,7 +47,10 @@ same cache asks the back end nothing, and a killed run resumes where it stopped.
 The controller reads each deciding signal's interval statistics and then starts its next
 interval (:meth:`~c2t_env.engine.Engine.begin_interval`), as the env does at its decision points,
 so the caption's delay, throughput and safety slots cover the interval since the signal's last
-decision.
+decision. (Under :meth:`c2t_env.vector.VectorTrafficEnv.run_controllers` the env has begun the
+interval itself just before the controller acts, so there those slots read 0; the queue,
+pressure and nearest-vehicle slots are the same either way. ``c2t simulate`` and
+:func:`c2t_env.controllers.run_controller` leave the intervals to the controller.)
 
 Example::
 
