@@ -29,6 +29,8 @@ Where we differ, and why:
   :class:`~c2t_env.controllers.MaxPressureController`'s choice. Fallbacks are counted
   (:class:`LLMControllerStats`), and ``c2t simulate`` prints the counts.
 * An intersection with no vehicle keeps its phase (LLMLight picks ETWT).
+* Temperature 0 by default, for answers that a rerun repeats (LLMLight samples at 0.1, top-p 1,
+  up to 3000 tokens; ``temperature=0.1`` and ``max_tokens=3000`` give that).
 
 Back ends are the judges' (:mod:`c2t_reward.prefer.judges`): ``llama_cpp`` (a GGUF model in
 process) and ``openai`` (any OpenAI-compatible server), through their ``complete_many``. The
