@@ -14,6 +14,7 @@ which this package cannot compute: nothing in ``c2t_env`` imports ``c2t_reward``
 
 from __future__ import annotations
 
+import json
 import time
 from collections.abc import Callable
 from dataclasses import dataclass
@@ -28,6 +29,9 @@ from c2t_env.engine import Engine
 from c2t_env.metrics import RECORD_DTYPE
 from c2t_env.replay.format import SUFFIX, ReplayError, ReplayWriter, json_safe
 from c2t_env.replay.geometry import DrivableGeometry
+from c2t_env.scenarios import BUILTIN_SCENARIOS
+from c2t_env.scenarios.network import Scenario
+from c2t_env.scenarios.registry import builtin_roadnet
 
 #: Rear-end time-to-collision below which a follower-leader pair is marked (s): the reward
 #: layer's safety-mask threshold (``SafetyMask.ttc_min``).
@@ -39,15 +43,41 @@ _MAX_SPEED_CMS = np.iinfo(np.uint16).max
 Annotate = Callable[[np.ndarray, np.ndarray, np.ndarray], list[dict[str, Any]]]
 
 
+def _intersection_roads(scenario: Scenario) -> list[list[int]]:
+    """The roads of each intersection in its roadnet ``roads`` list's order (CityFlow draws its
+    outline from them in that order), read again from the roadnet; where there is none, the
+    roads that start or end there in road order."""
+    net = scenario.network
+    roadnet = None
+    try:
+        if scenario.roadnet_file:
+            roadnet = json.loads(Path(scenario.roadnet_file).read_text(encoding="utf-8"))
+        elif scenario.name in BUILTIN_SCENARIOS:
+            roadnet = builtin_roadnet(scenario.name)
+    except (OSError, ValueError):  # the engine has the network already; the order is cosmetic
+        roadnet = None
+    if roadnet is not None:
+        index = {rid: r for r, rid in enumerate(net.road_ids)}
+        try:
+            return [
+                [index[name] for name in inter.get("roads", [])]
+                for inter in roadnet["intersections"]
+            ]
+        except (KeyError, TypeError):
+            pass
+    out: list[list[int]] = [[] for _ in range(net.n_intersections)]
+    for r in range(net.n_roads):
+        out[int(net.road_start[r])].append(r)
+        if net.road_end[r] != net.road_start[r]:
+            out[int(net.road_end[r])].append(r)
+    return out
+
+
 def network_header(engine: Engine) -> dict[str, Any]:
     """The header's ``network``: what the viewer draws and the CityFlow export writes."""
     net = engine.network
     geometry = DrivableGeometry.build(net)
-    inter_roads = [[] for _ in range(net.n_intersections)]
-    for r in range(net.n_roads):
-        inter_roads[int(net.road_start[r])].append(r)
-        if net.road_end[r] != net.road_start[r]:
-            inter_roads[int(net.road_end[r])].append(r)
+    inter_roads = _intersection_roads(engine.scenario)
     roads = []
     for r in range(net.n_roads):
         pts = net.road_points[net.road_point_offsets[r] : net.road_point_offsets[r + 1]]
