@@ -96,6 +96,12 @@ def json_safe(value: Any) -> Any:
     return value
 
 
+def _plain_default(value: Any) -> Any:
+    if isinstance(value, np.ndarray | np.generic):
+        return json_safe(value)
+    raise TypeError(f"{type(value).__name__} is not JSON serialisable")
+
+
 def _shuffle(raw: bytes, itemsize: int) -> bytes:
     if itemsize == 1 or not raw:
         return raw
@@ -204,7 +210,11 @@ class ReplayWriter:
             raise ReplayError(f"cannot write {self.path}: {exc.strerror or exc}") from None
         self._out.write(MAGIC + bytes([VERSION]))
         head = {**header, "format_version": VERSION, "chunk_steps": int(chunk_steps)}
-        text = json.dumps(json_safe(head), separators=(",", ":"), allow_nan=False).encode()
+        # the header is mostly plain lists already: NumPy values only need converting, not a
+        # walk over every coordinate (json_safe of a Jinan network takes half a second)
+        text = json.dumps(
+            head, separators=(",", ":"), allow_nan=False, default=_plain_default
+        ).encode()
         _write_block(self._out, b"H", zlib.compress(text, _ZLIB_LEVEL))
         _write_block(self._out, b"V", encode_arrays(vehicles))
         self.chunk_steps = int(chunk_steps)

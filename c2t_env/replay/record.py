@@ -257,8 +257,14 @@ class _SteppedBatch:
             self._capture.capture()
             self._started = True
         n = int(np.broadcast_to(np.asarray(n_steps, dtype=np.int64), (1,))[0])
+        engine = self._capture.engine
+        # The engine's own kernel call: the batch's costs ~10 ms a call (it hands the kernel
+        # every copy's state), the engine's ~0.1 ms; both advance the same state arrays. Lay the
+        # demand out first, as the batch would, and let the batch take the new arrays if it grew.
+        if engine.ensure_horizon(n):
+            self._batch._take_state()
         for _ in range(n):
-            self._batch.run_steps(1)
+            engine.run_steps(1)
             self._capture.capture()
 
 
