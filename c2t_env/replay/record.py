@@ -178,6 +178,10 @@ class StepCapture:
         now = self._counted()
         return {k: now[k] - self._counted0[k] for k in now}
 
+    def before_step(self) -> None:
+        """Note the lights the next step moves under (after this decision's phase requests)."""
+        self._light[:] = self.engine.state.roadlink_light
+
     def capture(self) -> None:
         """Write the current state as one step."""
         engine = self.engine
@@ -198,7 +202,6 @@ class StepCapture:
         red = veh[entered][self._light[rl] == RED].astype(np.int32)
         self._drivable[:] = -1
         self._drivable[veh] = drv
-        self._light = dy.roadlink_light.copy()
         self.found["harsh"] += len(harsh)
         self.found["red"] += len(red)
         # rear-end TTC of the follower-leader pairs now (the kernel's definition)
@@ -264,6 +267,7 @@ class _SteppedBatch:
         if engine.ensure_horizon(n):
             self._batch._take_state()
         for _ in range(n):
+            self._capture.before_step()
             engine.run_steps(1)
             self._capture.capture()
 

@@ -518,6 +518,10 @@ async function main() {
     if (!Number.isInteger(step) || step < 0) throw new Error(`?step= must be a whole step >= 0, got ${params.get("step")}`);
     position = Math.min(step, maxSteps() - 1);
   }
+  // fetch the first step's chunks before drawing: one unbroken chain of requests from the
+  // page's load to its first frame (a headless browser's virtual time waits for requests)
+  await Promise.all(views.map((v) =>
+    v.load(v.chunkIndex(Math.min(Math.floor(position), v.info.n_steps - 1)))));
   if (params.has("hover")) { // ?hover=<signal>: show that signal's tooltip (for screenshots)
     const s = Number(params.get("hover"));
     const v = views[0];
