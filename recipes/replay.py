@@ -33,6 +33,7 @@ from c2t_env.replay.cli import (
     record_controller,
     report,
 )
+from c2t_env.replay.format import ReplayError
 from c2t_env.replay.record import TTC_THRESHOLD, Annotate, RecordResult, record_episode
 
 _EPILOG = """\
@@ -96,8 +97,12 @@ def record_policy(
         ttc_threshold: TTC (s) below which pairs are marked.
 
     Raises:
-        RecipeError: No file, or not a recipe checkpoint.
+        ReplayError: No such file.
+        RecipeError: Not a readable recipe checkpoint.
     """
+    path = Path(checkpoint)
+    if not path.is_file():  # before importing torch: a typo should not take seconds to report
+        raise ReplayError(f"--policy: no checkpoint at {path}")
     import torch
     from omegaconf import OmegaConf
     from tensordict import TensorDict
@@ -105,9 +110,6 @@ def record_policy(
 
     from recipes.mappo import GROUP, RecipeError, make_env, make_policy, make_vector_env
 
-    path = Path(checkpoint)
-    if not path.is_file():
-        raise RecipeError(f"--policy: no checkpoint at {path}")
     try:
         ckpt = torch.load(path, weights_only=False)
     except Exception as exc:  # torch raises anything from pickle/zip errors to EOFError
@@ -153,10 +155,8 @@ def record_policy(
 
 def cmd_record(args: argparse.Namespace) -> int:
     """``c2t replay record``."""
-    from recipes.mappo import RecipeError
-
     if (args.controller is None) == (args.policy is None):
-        raise RecipeError("give --controller NAME or --policy CHECKPOINT (one of the two)")
+        raise ReplayError("give --controller NAME or --policy CHECKPOINT (one of the two)")
     if args.policy is not None:
         result = record_policy(
             args.policy,

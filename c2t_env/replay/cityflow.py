@@ -24,6 +24,7 @@ from the distances the replay holds (1 cm steps).
 from __future__ import annotations
 
 import functools
+import itertools
 import json
 import math
 from collections.abc import Iterator
@@ -149,8 +150,12 @@ def std_sort(items: list, less) -> None:
         while last - first > _SORT_THRESHOLD:
             if depth == 0:
                 # libstdc++ heap-sorts here; not reached by outlines (a few dozen points)
-                items[first:last] = sorted(items[first:last], key=functools.cmp_to_key(
-                    lambda a, b: -1 if less(a, b) else (1 if less(b, a) else 0)))
+                items[first:last] = sorted(
+                    items[first:last],
+                    key=functools.cmp_to_key(
+                        lambda a, b: -1 if less(a, b) else (1 if less(b, a) else 0)
+                    ),
+                )
                 return
             depth -= 1
             mid = first + (last - first) // 2
@@ -258,9 +263,7 @@ def replay_lines(reader: ReplayReader) -> Iterator[str]:
     geometry = DrivableGeometry.from_polylines(
         [
             np.asarray(net["drivable_points"][lo:hi])
-            for lo, hi in zip(
-                net["drivable_point_offsets"][:-1], net["drivable_point_offsets"][1:], strict=True
-            )
+            for lo, hi in itertools.pairwise(net["drivable_point_offsets"])
         ],
         net["n_lanes"],
     )

@@ -342,7 +342,9 @@ class ReplayReader:
                     self.vehicles = decode_arrays(payload)[1]
                 elif kind == b"C":
                     first, n = _CHUNK_HEAD.unpack_from(payload)
-                    self.chunks.append((start + _CHUNK_HEAD.size, length - _CHUNK_HEAD.size, first, n))
+                    self.chunks.append(
+                        (start + _CHUNK_HEAD.size, length - _CHUNK_HEAD.size, first, n)
+                    )
                 elif kind == b"E":
                     self.summary = json.loads(zlib.decompress(payload))
             except (zlib.error, ValueError, struct.error) as exc:

@@ -22,6 +22,7 @@ Vehicle points are computed here from the drivable and distance the file holds
 
 from __future__ import annotations
 
+import itertools
 import json
 import re
 import struct
@@ -77,7 +78,7 @@ class ServedReplay:
         offsets = net["drivable_point_offsets"]
         points = np.asarray(net["drivable_points"], dtype=np.float64)
         self.geometry = DrivableGeometry.from_polylines(
-            [points[lo:hi] for lo, hi in zip(offsets[:-1], offsets[1:], strict=True)],
+            [points[lo:hi] for lo, hi in itertools.pairwise(offsets)],
             net["n_lanes"],
         )
 
@@ -109,9 +110,7 @@ class ServedReplay:
             rl = net["lanelink_roadlink"][link]
             if net["roadlink_signal"][rl] >= 0 and rl not in lane_roadlinks[lane]:
                 lane_roadlinks[lane].append(rl)
-        lanes = [
-            np.round(self.geometry.polyline(d), 2).ravel().tolist() for d in range(n_lanes)
-        ]
+        lanes = [np.round(self.geometry.polyline(d), 2).ravel().tolist() for d in range(n_lanes)]
         junctions = [
             _outline(net, i, lane_length) for i, it in enumerate(inters) if not it["virtual"]
         ]
@@ -180,7 +179,7 @@ def _make_handler(replays: list[ServedReplay]):
     class Handler(BaseHTTPRequestHandler):
         server_version = "c2t-replay"
 
-        def log_message(self, format: str, *args: Any) -> None:  # noqa: A002 - the base's name
+        def log_message(self, format: str, *args: Any) -> None:
             pass  # quiet: the page asks for a chunk a second while playing
 
         def _send(self, body: bytes, content_type: str, status=HTTPStatus.OK) -> None:

@@ -21,9 +21,7 @@ def grid_replay(tmp_path_factory) -> Path:
     from recipes.replay import caption_annotator
 
     out = tmp_path_factory.mktemp("replay") / "grid_mp.c2treplay"
-    record_controller(
-        "grid_3x4", "maxpressure", out, seconds=SECONDS, annotate=caption_annotator()
-    )
+    record_controller("grid_3x4", "maxpressure", out, seconds=SECONDS, annotate=caption_annotator())
     return out
 
 

@@ -52,7 +52,9 @@ def _step(k: int, n_sig: int = 2) -> dict:
 
 
 def _write(path, steps: int, chunk_steps: int = 4, close: bool = True) -> None:
-    w = ReplayWriter(path, {"run": {"scenario": "toy"}, "network": {}}, {"flow": np.zeros(3)}, chunk_steps)
+    w = ReplayWriter(
+        path, {"run": {"scenario": "toy"}, "network": {}}, {"flow": np.zeros(3)}, chunk_steps
+    )
     for k in range(steps):
         w.add_step(k, _step(k))
         if k == 5:

@@ -2,6 +2,8 @@
 
 from __future__ import annotations
 
+import itertools
+
 import numpy as np
 import pytest
 from conftest import SECONDS
@@ -38,7 +40,9 @@ def test_recording_changes_nothing_and_ends_at_the_engine_state(tmp_path):
     plain = VectorTrafficEnv("grid_3x4", 1, horizon=SECONDS)
     expected = plain.run_controllers([make_controller("maxpressure")])[0]
     vec = VectorTrafficEnv("grid_3x4", 1, horizon=SECONDS)
-    result = record_episode(vec, tmp_path / "r.c2treplay", controller=make_controller("maxpressure"))
+    result = record_episode(
+        vec, tmp_path / "r.c2treplay", controller=make_controller("maxpressure")
+    )
     assert result.metrics["att"] == pytest.approx(expected["att"], abs=0)
     assert result.metrics["harsh_brakes"] == expected["harsh_brakes"]
     r = ReplayReader(result.path)
@@ -46,7 +50,8 @@ def test_recording_changes_nothing_and_ends_at_the_engine_state(tmp_path):
     engine = vec.engines[0]
     veh, drv = engine.running_vehicles()
     order = np.argsort(veh)
-    assert np.array_equal(last["vehicle"], veh[order]) and np.array_equal(last["drivable"], drv[order])
+    assert np.array_equal(last["vehicle"], veh[order])
+    assert np.array_equal(last["drivable"], drv[order])
     dis = engine.state.veh_dis[last["vehicle"]]
     assert np.abs(last["dis_cm"] / 100.0 - dis).max() <= 0.005
     assert np.array_equal(last["phase"], engine.state.signal_phase)
@@ -70,7 +75,7 @@ def test_positions_match_the_slow_polyline_walk(grid_replay):
     net = r.header["network"]
     pts = np.asarray(net["drivable_points"])
     off = net["drivable_point_offsets"]
-    polys = [pts[a:b] for a, b in zip(off[:-1], off[1:], strict=True)]
+    polys = [pts[a:b] for a, b in itertools.pairwise(off)]
     geometry = DrivableGeometry.from_polylines(polys, net["n_lanes"])
     # the lanes as drawn are as long as the engine measures them
     lengths = geometry.length()[: net["n_lanes"]]
