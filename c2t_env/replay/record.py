@@ -167,6 +167,8 @@ class StepCapture:
         #: Events found and events the engine counted, to check the former against the latter.
         self.found = {"harsh": 0, "red": 0}
         self._counted0 = self._counted()
+        #: Wall-clock seconds spent capturing and writing steps.
+        self.seconds = 0.0
 
     def _counted(self) -> dict[str, int]:
         c = self.engine.state.counters
@@ -184,6 +186,11 @@ class StepCapture:
 
     def capture(self) -> None:
         """Write the current state as one step."""
+        start = time.perf_counter()
+        self._capture()
+        self.seconds += time.perf_counter() - start
+
+    def _capture(self) -> None:
         engine = self.engine
         dy = engine.state
         veh, drv = engine.running_vehicles()
@@ -212,7 +219,6 @@ class StepCapture:
         with np.errstate(divide="ignore", invalid="ignore"):
             ttc = np.where(closing > 0, np.maximum(dy.veh_gap[f], 0.0) / closing, np.inf)
         low = ttc < self.ttc_threshold
-        counts = engine.counts()
         columns = {
             "n_vehicles": len(veh),
             "vehicle": veh,
@@ -239,7 +245,6 @@ class StepCapture:
             "ttc_leader": lead[low],
             "ttc_ms": np.round(ttc[low] * 1000.0),
         }
-        _ = counts
         self.writer.add_step(engine.steps, columns)
 
 
@@ -396,6 +401,7 @@ def record_episode(
         summary = {
             "metrics": metrics,
             "wall_s": wall,
+            "capture_s": capture.seconds,
             "events_found": capture.found,
             "events_counted": capture.counted,
         }

@@ -20,7 +20,7 @@ import pytest
 from c2t_env.replay.server import ReplayServer
 
 WINDOW = (1400, 760)
-STEP = 60
+STEP = 110
 DOCS_SHOT = Path(__file__).resolve().parents[2] / "docs" / "replay_viewer.png"
 
 
