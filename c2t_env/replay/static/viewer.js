@@ -433,16 +433,21 @@ function redraw() {
   drawQueued = true;
   requestAnimationFrame(() => {
     drawQueued = false;
-    if (failed) return;
-    const step = Math.floor(position);
-    let all = true;
-    for (const v of views) all = v.draw(step) && all;
-    const dt = (replays[0].run && replays[0].run.dt) || 1;
-    document.getElementById("clock").textContent = `t = ${(step * dt).toFixed(0)} s`;
-    document.getElementById("timeline").value = String(step);
-    if (all) setStatus(`ready step ${step}`, "ready");
-    else setStatus(`loading step ${step}`, "loading");
+    drawNow();
   });
+}
+
+// Draw the current step in every view now (not at the next animation frame).
+function drawNow() {
+  if (failed) return;
+  const step = Math.floor(position);
+  let all = true;
+  for (const v of views) all = v.draw(step) && all;
+  const dt = (replays[0].run && replays[0].run.dt) || 1;
+  document.getElementById("clock").textContent = `t = ${(step * dt).toFixed(0)} s`;
+  document.getElementById("timeline").value = String(step);
+  if (all) setStatus(`ready step ${step}`, "ready");
+  else setStatus(`loading step ${step}`, "loading");
 }
 
 function maxSteps() { return Math.max(...replays.map((r) => r.n_steps)); }
@@ -533,7 +538,9 @@ async function main() {
       showTooltip(v, s, x, y);
     }
   }
-  redraw();
+  // drawn in the task that got the data: a headless browser's virtual time may run out
+  // between the last request and the next animation frame
+  drawNow();
   if (params.get("play") === "1") setPlaying(true);
 }
 
