@@ -48,7 +48,9 @@ float32`` per vehicle (CityFlow's ids are ``flow_<flow>_<index_in_flow>``).
 A recording cut short (a crash, Ctrl-C) lacks the end block: :class:`ReplayReader` still reads
 every whole chunk and says ``complete=False``. Positions are not stored: the drivable and the
 distance along it are smaller and exact, and :class:`~c2t_env.replay.geometry.DrivableGeometry`
-turns them into points and headings.
+turns them into points and headings. Lane-change shadows (:mod:`c2t_env.core.lanechange`) are not
+vehicles and are left out; a vehicle changing lanes is drawn on its lane (the lateral offset of a
+change under way is not recorded).
 """
 
 from __future__ import annotations
