@@ -4,6 +4,7 @@ policy checkpoint), export, and the errors a user can cause."""
 from __future__ import annotations
 
 import importlib.metadata
+import re
 import tomllib
 from pathlib import Path
 
@@ -74,7 +75,7 @@ def test_user_errors_exit_2_with_the_reason(argv, message, capsys, tmp_path, mon
     assert replay_main(argv) == 2
     err = capsys.readouterr().err
     assert err.startswith("error: ")
-    assert pytest.importorskip("re").search(message, err), err
+    assert re.search(message, err), err
 
 
 def _checkpoint(path: Path) -> Path:
