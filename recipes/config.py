@@ -58,6 +58,10 @@ class RewardConfig:
 
     name: str = "ext"  # ext: env reward only; c2t: external + intrinsic + safety streams
     scorer: str | None = None  # path of a trained scorer (c2t fit-scorer); required for c2t
+    # scorer fusion (instead of `scorer`): r_phi = sum_i scorer_weights[i] * r_phi^i, fused
+    # before the intrinsic stream's z-score (c2t_reward.shape.fusion); e.g. [source, target]
+    scorers: list[str] = field(default_factory=list)
+    scorer_weights: list[float] = field(default_factory=list)  # one per scorers (empty: 1/n)
     ttc_min: float = 1.5  # safety mask: TTC P10 threshold tau_ttc (s)
     a_max: float = 3.0  # safety mask: |a_near| threshold (m/s^2)
     use_mask: bool = True  # ablation switch: apply the safety mask

@@ -58,7 +58,18 @@ from c2t_env.options import EnvOptions
 from recipes.config import AlgoConfig, EnvConfig, RewardConfig, register_configs
 
 GROUP = "tls"  # TorchRL groups agents tls_0..tls_{n-1} into one group "tls"
-EVAL_KEYS = ("att", "aql", "awt", "ttc_p10", "ttc_p25", "harsh_brakes_per_km", "oscillation")
+# the paper's tables: efficiency, safety, stability, and the appendix's energy proxies
+EVAL_KEYS = (
+    "att",
+    "aql",
+    "awt",
+    "ttc_p10",
+    "ttc_p25",
+    "harsh_brakes_per_km",
+    "oscillation",
+    "stops_per_vehicle",
+    "speed_variance",
+)
 
 # torchrl says it was tested with pettingzoo 1.24.3; harmless with 1.27 (STACK.md)
 warnings.filterwarnings("ignore", message="PettingZoo in TorchRL is tested", category=UserWarning)
@@ -107,9 +118,6 @@ def reward_settings(reward_cfg: RewardConfig | DictConfig, total_frames: int, ga
         }
     if reward_cfg.name != "c2t":
         raise RecipeError(f"reward.name must be 'ext' or 'c2t', got {reward_cfg.name!r}")
-    if not reward_cfg.scorer:
-        raise RecipeError("reward=c2t needs reward.scorer=<path of a scorer from c2t fit-scorer>")
-    from c2t_reward.distil.scorer import Scorer
     from c2t_reward.shape.schedules import (
         ConstantSchedule,
         LinearWarmup,
@@ -136,7 +144,7 @@ def reward_settings(reward_cfg: RewardConfig | DictConfig, total_frames: int, ga
         raise RecipeError(
             f"reward.schedule must be one of {', '.join(schedules)}, got {reward_cfg.schedule!r}"
         )
-    scorer = Scorer.load(reward_cfg.scorer) if reward_cfg.use_intrinsic else None
+    scorer = _load_scorer(reward_cfg)
     mask = None
     if reward_cfg.use_mask:
         mask = SafetyMask(
@@ -157,6 +165,44 @@ def reward_settings(reward_cfg: RewardConfig | DictConfig, total_frames: int, ga
         "lambda_after_norm": bool(reward_cfg.lambda_after_norm),
         "mix": reward_cfg.mix,
     }
+
+
+def _load_scorer(reward_cfg: RewardConfig | DictConfig):
+    """``reward.scorer`` loaded, or ``reward.scorers`` fused with ``reward.scorer_weights``
+    (:class:`~c2t_reward.shape.fusion.FusedScorer`), or ``None`` without the intrinsic stream."""
+    scorers = list(reward_cfg.get("scorers") or [])
+    weights = [float(w) for w in reward_cfg.get("scorer_weights") or []]
+    if scorers and reward_cfg.scorer:
+        raise RecipeError(
+            "give reward.scorer (one scorer) or reward.scorers (a fusion), not both "
+            f"(got scorer={reward_cfg.scorer!r}, scorers={scorers})"
+        )
+    if weights and not scorers:
+        raise RecipeError(
+            f"reward.scorer_weights={weights} needs reward.scorers (one weight per scorer)"
+        )
+    if scorers and weights and len(weights) != len(scorers):
+        raise RecipeError(
+            f"reward.scorer_weights has {len(weights)} weights for {len(scorers)} "
+            "reward.scorers: give one per scorer (or none for equal weights)"
+        )
+    if not scorers and not reward_cfg.scorer:
+        raise RecipeError(
+            "reward=c2t needs reward.scorer=<path of a scorer from c2t fit-scorer> "
+            "(or reward.scorers=[...] for a fusion)"
+        )
+    if not reward_cfg.use_intrinsic:
+        return None
+    if not scorers:
+        from c2t_reward.distil.scorer import Scorer
+
+        return Scorer.load(reward_cfg.scorer)
+    from c2t_reward.shape.fusion import FusionError, load_fused_scorer
+
+    try:
+        return load_fused_scorer(scorers, weights)
+    except FusionError as exc:
+        raise RecipeError(f"reward.scorers / reward.scorer_weights: {exc}") from None
 
 
 def make_reward_wrapper(
@@ -373,9 +419,20 @@ def make_loss(policy, critic, env, algo: AlgoConfig | DictConfig):
 
 # ----------------------------------------------------------------------------- evaluation
 @torch.no_grad()
-def evaluate_policy(policy, cfg: DictConfig, seeds, scenario: str | None = None) -> dict:
+def evaluate_policy(
+    policy,
+    cfg: DictConfig,
+    seeds,
+    scenario: str | None = None,
+    *,
+    with_series: bool = False,
+    series_bin_s: float | None = 60.0,
+) -> dict:
     """Deterministic (argmax) policy on fresh envs, one copy per seed stepped together: mean
-    network metrics over ``seeds`` (each copy is the PettingZoo env with its seed)."""
+    network metrics over ``seeds`` (each copy is the PettingZoo env with its seed).
+
+    ``with_series``: also ``series``, the episode over time (:class:`EpisodeSeries`: the
+    safety mask's activation rate, queue and ATT so far per ``series_bin_s`` seconds)."""
     from tensordict import TensorDict
     from torchrl.envs.utils import ExplorationType, set_exploration_type
 
@@ -386,17 +443,99 @@ def evaluate_policy(policy, cfg: DictConfig, seeds, scenario: str | None = None)
         with set_exploration_type(ExplorationType.DETERMINISTIC):
             return policy(td)[GROUP, "action"].numpy()
 
-    return _mean_metrics(vec.run_episodes(act))
+    series = EpisodeSeries(vec, cfg) if with_series else None
+    out = _mean_metrics(vec.run_episodes(act, series))
+    if series is not None:
+        out["series"] = series.result(series_bin_s)
+    return out
 
 
-def evaluate_controller(name: str, cfg: DictConfig, seeds, scenario: str | None = None) -> dict:
+def evaluate_controller(
+    name: str,
+    cfg: DictConfig,
+    seeds,
+    scenario: str | None = None,
+    *,
+    with_series: bool = False,
+    series_bin_s: float | None = 60.0,
+) -> dict:
     """FixedTime / MaxPressure through the same env protocol as the policy (under the
-    ``llmlight`` protocol, LLMLight's variants of them), one copy per seed."""
+    ``llmlight`` protocol, LLMLight's variants of them), one copy per seed.
+
+    ``with_series``: also ``series`` (see :func:`evaluate_policy`)."""
     from c2t_env.protocols import get_protocol
 
     vec = make_vector_env(cfg.env, seeds=seeds, scenario=scenario)
     proto = get_protocol(cfg.env.protocol)
-    return _mean_metrics(vec.run_controllers([proto.controller(name) for _ in vec.engines]))
+    series = EpisodeSeries(vec, cfg) if with_series else None
+    out = _mean_metrics(vec.run_controllers([proto.controller(name) for _ in vec.engines], series))
+    if series is not None:
+        out["series"] = series.result(series_bin_s)
+    return out
+
+
+class EpisodeSeries:
+    """An evaluation episode over time: the ``on_step`` hook of ``VectorTrafficEnv.run_episodes``.
+
+    After every step it keeps the acting agents' records (one per (intersection, decision)
+    pair) of the copies still in their first episode, and each such copy's ATT so far; then
+    :meth:`result` bins them (:func:`c2t_reward.shape.mask_rate.mask_activation_series`) with
+    the safety mask of ``cfg.reward`` (``reward.ttc_min``, ``a_max``, ``red_light``,
+    ``harsh_brakes_max``; default ttc_min 1.5 s), whether or not the run used the C2T reward.
+    """
+
+    def __init__(self, vec, cfg: DictConfig) -> None:
+        from c2t_reward.shape.wrapper import SafetyMask
+
+        r = cfg.get("reward") or RewardConfig()
+        self.mask = SafetyMask(
+            ttc_min=float(r.ttc_min),
+            a_max=float(r.a_max),
+            red_light=bool(r.red_light),
+            harsh_brakes_max=r.harsh_brakes_max,
+        )
+        self.vec = vec
+        self.horizon = float(vec.horizon)
+        self._records: list[np.ndarray] = []
+        self._att_time: list[float] = []
+        self._att: list[float] = []
+
+    def __call__(self, step, live: np.ndarray) -> None:
+        """Record one step (``step.acting``: who decided; ``live``: copies in their episode)."""
+        acting = step.acting & live[:, None]
+        if acting.any():
+            self._records.append(self.vec.records()[acting])
+        for b in np.flatnonzero(live).tolist():
+            engine = self.vec.engines[b]
+            self._att_time.append(float(engine.time))
+            self._att.append(float(engine.average_travel_time()))
+
+    def result(self, bin_s: float | None = 60.0) -> dict[str, list]:
+        """``time`` (bin ends, s), ``mask_rate`` (fraction of the bin's (intersection,
+        decision) pairs with an active mask), ``decisions`` (pairs per bin), ``queue`` (mean
+        stopped vehicles per intersection at its decisions) and ``att`` (mean ATT so far, s,
+        over the copies' steps in the bin), as lists; NaN where a bin has none."""
+        from c2t_reward.shape.mask_rate import binned_mean, mask_activation_series, time_bins
+
+        records = np.concatenate(self._records) if self._records else self.vec.records()[:0, 0]
+        out = mask_activation_series(
+            records,
+            mask=self.mask,
+            bin_s=bin_s,
+            horizon=self.horizon if bin_s is not None else None,
+            values={"queue": records["queue"].sum(axis=-1)},
+        )
+        if bin_s is None:
+            # one bin per decision time: the ATT of the steps at those times
+            labels = out["time"]
+            pos = np.searchsorted(labels, self._att_time)
+            hit = (pos < len(labels)) & (labels[np.minimum(pos, len(labels) - 1)] == self._att_time)
+            att = binned_mean(pos[hit], np.asarray(self._att)[hit], len(labels))
+        else:
+            _, index = time_bins(np.asarray(self._att_time), bin_s, self.horizon)
+            att = binned_mean(index, np.asarray(self._att), len(out["time"]))
+        out["att"] = att
+        return {k: np.asarray(v).tolist() for k, v in out.items()}
 
 
 def _mean_metrics(runs: list[dict]) -> dict:

@@ -6,6 +6,11 @@ runs them on their own through :func:`main`.
 * ``c2t fit-scorer --buffer buffer.npz --labels labels.npz --variant fusion --out scorer.pt``:
   train a Bradley-Terry scorer on a label set over an observation buffer, save it, and print a
   summary (train/validation sizes, epochs, best validation loss, accuracy, AUC, Spearman).
+* ``c2t fit-scorer --init jinan.pt --fraction 0.01 --fraction-seed 0 --buffer hz.npz
+  --labels hz_labels.npz --out hz_1pct.pt``: fine-tune a trained scorer (its weights,
+  vocabulary and numeric standardisation; target words it never saw read as ``<unk>``) on a
+  seeded 1 % of a target label set (the paper's city transfer). Options not given keep the
+  initial scorer's values; an architecture option that differs from it is refused.
 * ``c2t eval-scorer --scorer scorer.pt --buffer buffer.npz --labels labels.npz``: the offline
   metrics of a saved scorer on a label set.
 
@@ -224,24 +229,45 @@ def _print_table(title: str, rows: list[tuple[str, str]]) -> None:
 # -------------------------------------------------------------------------------- commands
 def cmd_fit_scorer(args: argparse.Namespace) -> int:
     """``c2t fit-scorer``: train a scorer on a label set, save it, print a summary."""
+    import dataclasses
+
     from c2t_reward.distil.preferences import fit_labels
-    from c2t_reward.distil.scorer import ScorerConfig
+    from c2t_reward.distil.scorer import Scorer, ScorerConfig
 
     options = {
         field: getattr(args, dest)
         for dest, field in _CONFIG_OPTIONS.items()
         if getattr(args, dest) is not None
     }
-    config = ScorerConfig(**options, progress=not args.quiet)
+    init = None
+    if args.init:
+        init = Scorer.load(args.init)
+        # fine-tuning: the options given replace the initial scorer's, the rest are its own
+        config = dataclasses.replace(init.config, **options, progress=not args.quiet)
+    else:
+        config = ScorerConfig(**options, progress=not args.quiet)
     buffer = read_buffer(args.buffer)
-    result = fit_labels(buffer, read_labels(args.labels, buffer), config)
+    result = fit_labels(
+        buffer,
+        read_labels(args.labels, buffer),
+        config,
+        init=init,
+        fraction=args.fraction,
+        fraction_seed=args.fraction_seed,
+    )
     out = result.scorer.save(args.out)
     m = result.metrics
     if args.history:
         atomic_write_text(args.history, json.dumps(result.history, indent=2))
+    start = [("initial scorer", str(args.init))] if args.init else []
+    if args.fraction is not None:
+        start.append(("label fraction (seed)", f"{args.fraction:g} ({args.fraction_seed})"))
+    if "init_val_loss" in m:
+        start.append(("initial scorer's validation loss", _fmt(m["init_val_loss"])))
     _print_table(
         f"scorer {config.variant} (captions {config.caption_variant})",
         [
+            *start,
             ("pairs train / validation", f"{_fmt(m['n_train'])} / {_fmt(m['n_val'])}"),
             ("distinct observations", _fmt(m["n_obs"])),
             ("epochs run (best)", f"{_fmt(m['epochs_run'])} ({_fmt(m['best_epoch'])})"),
@@ -329,6 +355,25 @@ def register(subparsers: argparse._SubParsersAction) -> None:
     fit_p.add_argument("--d-model", type=int, help="model width")
     fit_p.add_argument("--n-layers", type=int, help="transformer blocks of the caption encoder")
     fit_p.add_argument("--threads", type=int, help="torch threads while fitting")
+    fit_p.add_argument(
+        "--init",
+        metavar="SCORER",
+        help="fine-tune this scorer file (its weights, vocabulary and numeric scaling) instead "
+        "of training from scratch; unset options keep its values (--epochs 0: a copy)",
+    )
+    fit_p.add_argument(
+        "--fraction",
+        type=float,
+        metavar="F",
+        help="fit on a seeded fraction F in (0, 1] of the decisive labels (e.g. 0.01)",
+    )
+    fit_p.add_argument(
+        "--fraction-seed",
+        type=int,
+        default=0,
+        metavar="S",
+        help="seed of the --fraction draw (default 0)",
+    )
     fit_p.add_argument("--history", help="also write the per-epoch history as JSON here")
     fit_p.add_argument("--quiet", action="store_true", help="no progress bar")
     fit_p.set_defaults(handler=cmd_fit_scorer)

@@ -206,7 +206,8 @@ class ScorerConfig:
         zeta: Weight of the centering term ``zeta (E[r])^2``.
         lr: Adam learning rate.
         batch_size: Pairs per minibatch.
-        epochs: Maximum epochs.
+        epochs: Maximum epochs (0 only when fine-tuning: ``fit(init=...)`` then keeps the
+            initial scorer's weights).
         patience: Epochs without a better validation loss before stopping.
         val_fraction: Fraction of the pairs held out for validation (0 = none, no early stop).
         seed: Seed of the split, the initialisation and the minibatch order.
@@ -263,7 +264,8 @@ class ScorerConfig:
             ("zeta", self.zeta >= 0 and math.isfinite(self.zeta), "a finite number >= 0"),
             ("lr", self.lr > 0 and math.isfinite(self.lr), "a finite number > 0"),
             ("batch_size", self.batch_size >= 1, "an integer >= 1"),
-            ("epochs", self.epochs >= 1, "an integer >= 1"),
+            # 0 only makes sense when fine-tuning (fit(init=...) keeps the initial weights)
+            ("epochs", self.epochs >= 0, "an integer >= 0"),
             ("patience", self.patience >= 1, "an integer >= 1"),
             ("val_fraction", 0.0 <= self.val_fraction < 1.0, "in [0, 1)"),
             ("num_threads", self.num_threads is None or self.num_threads >= 1, "None or >= 1"),
@@ -1146,6 +1148,49 @@ class Scorer:
 
 
 # -------------------------------------------------------------------------------- fitting
+#: ScorerConfig fields that fix the network's shape and inputs: a fine-tuned scorer
+#: (``fit(init=...)``) keeps its initial scorer's values.
+ARCHITECTURE_FIELDS: tuple[str, ...] = (
+    "variant",
+    "caption_variant",
+    "numeric_fields",
+    "d_model",
+    "n_layers",
+    "n_attn_heads",
+    "conv_kernel",
+    "max_tokens",
+    "min_token_count",
+    "n_heads",
+    "head_weights",
+    "dropout",  # a net without dropout has no Dropout modules to switch on
+)
+
+
+def finetune_config(init: Scorer, config: ScorerConfig | None = None) -> ScorerConfig:
+    """The config of fine-tuning ``init``: ``config``'s training options (lr, epochs, seed,
+    tau, eta, zeta, batch size, patience, validation share, threads, progress) on ``init``'s
+    architecture (:data:`ARCHITECTURE_FIELDS`).
+
+    Args:
+        init: The scorer to start from.
+        config: The training options; ``None``: ``init``'s own config.
+
+    Raises:
+        ScorerConfigError: ``config`` differs from ``init``'s config in an architecture field
+            (the message names it).
+    """
+    if config is None:
+        return init.config
+    for key in ARCHITECTURE_FIELDS:
+        if getattr(config, key) != getattr(init.config, key):
+            raise ScorerConfigError(
+                f"scorer option {key!r} is {getattr(config, key)!r} but the initial scorer was "
+                f"built with {getattr(init.config, key)!r}: fine-tuning keeps the architecture "
+                "(leave the option unset)"
+            )
+    return config
+
+
 @dataclass
 class FitResult:
     """What :func:`fit` returns.
@@ -1317,8 +1362,20 @@ def fit(
     labels: np.ndarray,
     weights: np.ndarray | None = None,
     config: ScorerConfig | None = None,
+    *,
+    init: Scorer | None = None,
 ) -> FitResult:
     """Train a scorer on preference pairs (paper Algorithm 2, eq. ``bt_loss_full``).
+
+    Fine-tuning (``init``; the paper's few-shot relabelling for city transfer): training starts
+    from ``init``'s weights instead of a seeded initialisation, and keeps its tokenizer and
+    numeric standardisation, so that the network reads its inputs exactly as ``init`` did
+    (with 0 epochs the result scores as ``init`` does). Words of the new captions that
+    ``init``'s vocabulary lacks map to ``<unk>``, as :class:`~c2t_reward.distil.tokenizer.Tokenizer`
+    maps every unknown word (numbers always have a token: their buckets are fixed); the numeric
+    columns are standardised with ``init``'s means and stds. The validation loss of ``init``
+    itself is the epoch-0 baseline of early stopping, so the result is never worse than
+    ``init`` on the validation pairs.
 
     Args:
         records_a: ``structured[n]`` records of each pair's first observation.
@@ -1328,16 +1385,24 @@ def fit(
         captions_b: Same for the second observations.
         labels: ``int[n]`` judge labels in {1, 2} (1: the first is better).
         weights: ``float[n]`` importance weights ``w ∝ 1/nu(template)`` (``None``: all 1).
-        config: Options (:class:`ScorerConfig`; defaults when ``None``).
+        config: Options (:class:`ScorerConfig`; defaults when ``None``; with ``init``, the
+            training options of :func:`finetune_config`, ``init``'s config when ``None``).
+        init: A trained scorer to fine-tune (``None``: train from scratch).
 
     Returns:
-        The scorer of the best validation epoch, the per-epoch history and offline metrics.
+        The scorer of the best validation epoch, the per-epoch history and offline metrics
+        (with ``init``, also ``init_val_loss``: ``init``'s validation loss).
 
     Raises:
         ScorerInputError: Inconsistent inputs.
-        ScorerConfigError: Invalid options.
+        ScorerConfigError: Invalid options (``epochs=0`` without ``init``, an architecture
+            option that differs from ``init``'s).
     """
+    if init is not None:
+        config = finetune_config(init, config)
     config = config or ScorerConfig()
+    if init is None and config.epochs == 0:
+        raise ScorerConfigError("scorer option 'epochs' must be >= 1 when not fine-tuning, got 0")
     started = time.perf_counter()
     records_a = _require_records(records_a, config.numeric_fields if config.uses_numerics else ())
     records_b = _require_records(records_b, config.numeric_fields if config.uses_numerics else ())
@@ -1370,24 +1435,44 @@ def fit(
             encoded = x = None
             if config.uses_captions:
                 assert obs_captions is not None
-                tokenizer = Tokenizer.build(
-                    [obs_captions[i] for i in train_obs], config.min_token_count, config.max_tokens
-                )
+                if init is not None:
+                    # a fresh copy (its piece cache is its own); unseen words become <unk>
+                    tokenizer = Tokenizer.from_state_dict(init.tokenizer.state_dict())
+                else:
+                    tokenizer = Tokenizer.build(
+                        [obs_captions[i] for i in train_obs],
+                        config.min_token_count,
+                        config.max_tokens,
+                    )
                 encoded = tokenizer.encode(obs_captions)
             if config.uses_numerics:
-                numeric = NumericFeatures.fit(obs_records[train_obs], config.numeric_fields)
+                if init is not None:
+                    numeric = init.numeric
+                else:
+                    numeric = NumericFeatures.fit(obs_records[train_obs], config.numeric_fields)
                 x = numeric.transform(obs_records)
-            net = RewardNet(
-                config,
-                vocab_size=len(tokenizer) if tokenizer else 0,
-                n_numeric=len(numeric.columns) if numeric else 0,
-            )
+            if init is not None:
+                net = copy.deepcopy(init.net).requires_grad_(True)
+            else:
+                net = RewardNet(
+                    config,
+                    vocab_size=len(tokenizer) if tokenizer else 0,
+                    n_numeric=len(numeric.columns) if numeric else 0,
+                )
             batcher = _Batcher(net, encoded, x)
             optimiser = torch.optim.Adam(net.parameters(), lr=config.lr)
             generator = torch.Generator().manual_seed(config.seed)
             w_train = weights[train] / weights[train].sum() * len(train)  # mean 1 over training
             history: list[dict[str, float]] = []
             best_loss, best_epoch, best_state, stale = math.inf, 0, None, 0
+            init_val_loss = math.nan
+            if init is not None and len(val):
+                # the initial scorer is epoch 0: fine-tuning keeps it unless it improves
+                net.eval()
+                init_val_loss = _eval_loss(
+                    batcher, obs_a[val], obs_b[val], labels[val], weights[val], config
+                )[0]
+                best_loss, best_state = init_val_loss, copy.deepcopy(net.state_dict())
             epochs = range(1, config.epochs + 1)
             bar = None
             if config.progress:
@@ -1475,6 +1560,8 @@ def fit(
                 }
             for key in ("accuracy", "auc", "spearman", "spearman_n"):
                 metrics[f"val_{key}"] = float(val_m[key])
+            if init is not None:
+                metrics["init_val_loss"] = float(init_val_loss)
             metrics["n_params"] = float(sum(p.numel() for p in net.parameters()))
             metrics["vocab_size"] = float(len(tokenizer) if tokenizer else 0)
     finally:
@@ -1554,6 +1641,7 @@ def inference_cost(
 
 
 __all__ = [
+    "ARCHITECTURE_FIELDS",
     "DEFAULT_NUMERIC_FIELDS",
     "OPTIONAL_FIELDS",
     "SCORER_FORMAT",
@@ -1571,6 +1659,7 @@ __all__ = [
     "ScorerInputError",
     "bt_loss",
     "evaluate",
+    "finetune_config",
     "fit",
     "inference_cost",
     "observation_table",
