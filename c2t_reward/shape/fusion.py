@@ -11,8 +11,9 @@ z-score rescales the sum, not each term); scorers fitted with the same Bradley-T
 and centring term have comparable scales.
 
 The weights are used as given (they need not sum to 1; a weight may be 0, and that scorer is
-then not called). :class:`FusedScorer` follows the wrapper's :class:`~c2t_reward.shape.wrapper.Scorer`
-protocol, so it serves both :class:`~c2t_reward.shape.wrapper.C2TReward` and the batched
+then not called). :class:`FusedScorer` follows the wrapper's
+:class:`~c2t_reward.shape.wrapper.Scorer` protocol, so it serves both
+:class:`~c2t_reward.shape.wrapper.C2TReward` and the batched
 :class:`~c2t_reward.shape.wrapper.RewardMix` of the TorchRL-native env path.
 """
 

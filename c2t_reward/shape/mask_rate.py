@@ -68,7 +68,7 @@ def time_bins(
     end = float(times.max(initial=0.0))
     if horizon is not None:
         end = max(end, float(horizon))
-    n_bins = max(int(math.ceil(end / bin_s)), 1)
+    n_bins = max(math.ceil(end / bin_s), 1)
     return np.arange(1, n_bins + 1, dtype=np.float64) * bin_s, index
 
 
@@ -138,4 +138,4 @@ def mask_activation_series(
     return out
 
 
-__all__ = ["binned_mean", "mask_active", "mask_activation_series", "time_bins"]
+__all__ = ["binned_mean", "mask_activation_series", "mask_active", "time_bins"]
