@@ -102,9 +102,8 @@ def test_init_keeps_a_caption_scorers_vocabulary(cities) -> None:
     assert tuned.tokenizer is not src.tokenizer
     unseen = "zebra-crossing"
     assert unseen not in src.tokenizer.index
-    assert tuned.tokenizer.encode([f"queue N {unseen} ; delay 3 s"]).ids[0, 2] == (
-        tuned.tokenizer.index[UNK]
-    )
+    ids = tuned.tokenizer.encode([f"queue N {unseen} ; delay 3 s"]).ids
+    assert ids[0, 2] == tuned.tokenizer.index[UNK]
     copy = fit_labels(
         buffer, labels, ScorerConfig(**{**fast, "epochs": 0}), init=src, fraction=0.3
     ).scorer
