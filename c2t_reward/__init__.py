@@ -17,7 +17,8 @@ contract       :mod:`~c2t_reward.records`: the record protocol every stage reads
                :mod:`~c2t_reward.distil.tokenizer`
 3  shape       :mod:`~c2t_reward.shape.wrapper` (safety mask, mix, C2TReward, RewardMix),
                :mod:`~c2t_reward.shape.normalize`, :mod:`~c2t_reward.shape.schedules`,
-               :mod:`~c2t_reward.shape.adapters` (sumo-rl)
+               :mod:`~c2t_reward.shape.adapters` (sumo-rl), :mod:`~c2t_reward.shape.fusion`
+               (fused scorers), :mod:`~c2t_reward.shape.mask_rate` (mask activation over time)
 commands       :mod:`~c2t_reward.cli.reward` (collect, label), :mod:`~c2t_reward.cli.scorer`
                (fit-scorer, eval-scorer)
 =============  =================================================================================
