@@ -925,9 +925,12 @@ def config_changes(saved: dict, cfg: DictConfig) -> dict[str, tuple[Any, Any]]:
     checkpoint's config and ``cfg``, leaving out :data:`RESUME_FREE_KEYS`."""
     old, new = _flat(saved), _flat(OmegaConf.to_container(cfg, resolve=True))
     free = RESUME_FREE_KEYS
+    # a key added to the schema after the checkpoint was written, at its unset value (an
+    # empty reward.scorers), changes nothing: older checkpoints still resume
+    added = {k for k in set(new) - set(old) if new[k] in (None, [])}
     return {
         k: (old.get(k), new.get(k))
-        for k in sorted(set(old) | set(new))
+        for k in sorted((set(old) | set(new)) - added)
         if old.get(k) != new.get(k) and not any(k == f or k.startswith(f"{f}.") for f in free)
     }
 

@@ -137,3 +137,16 @@ def test_fusion_config_errors_name_the_keys(scorer_files, overrides, match) -> N
     cfg = tiny_cfg(*(o.format(scorer_files[0]) for o in overrides))
     with pytest.raises(RecipeError, match=match):
         make_reward_wrapper(object(), cfg.reward, total_frames=10)
+
+
+def test_checkpoints_from_before_the_fusion_keys_still_resume() -> None:
+    from omegaconf import OmegaConf
+
+    from recipes.mappo import config_changes
+
+    cfg = tiny_cfg()
+    saved = OmegaConf.to_container(cfg, resolve=True)
+    del saved["reward"]["scorers"], saved["reward"]["scorer_weights"]
+    assert config_changes(saved, cfg) == {}
+    fused = tiny_cfg("reward.scorers=[a.pt]")
+    assert set(config_changes(saved, fused)) == {"reward.scorers"}
