@@ -173,14 +173,19 @@ class SuiteBudget:
     scorer_budget: str  # the pipeline budget of stages 1-3 (records, labels, scorer)
     surge_seconds: float  # episode length of the surge variant's evaluation (window 1200-1500 s)
     day_seconds: float  # episode length of the 24 h variant's evaluation
+    transfer_fraction: float  # share of the target's decisive labels the source scorer is tuned on
     extra: tuple[str, ...] = ()  # further overrides of every training (e.g. fewer env copies)
 
 
 BUDGETS = {
     # the paper's protocol at the budget of the Jinan 1 table (153,600 frames per run), 5 seeds
-    "paper": SuiteBudget(3600.0, 40, 3840, 5, (0,), (0, 1, 2, 3, 4), "table", 3600.0, 86400.0),
+    "paper": SuiteBudget(
+        3600.0, 40, 3840, 5, (0,), (0, 1, 2, 3, 4), "table", 3600.0, 86400.0, 0.01
+    ),
     # plumbing only: every suite in minutes on two cores
-    "quick": SuiteBudget(300.0, 2, 40, 1, (0,), (0,), "tiny", 1500.0, 1800.0, ("env.num_envs=2",)),
+    "quick": SuiteBudget(
+        300.0, 2, 40, 1, (0,), (0,), "tiny", 1500.0, 1800.0, 0.1, ("env.num_envs=2",)
+    ),
 }
 
 
@@ -229,8 +234,11 @@ def code_digest(parts: tuple[str, ...]) -> str:
 
 
 def _short(override: str) -> str:
-    """``reward.scorer=<cache>/scorer-<key>/scorer.pt`` shown as its stage key."""
-    return Path(override.split("=", 1)[1]).parent.name
+    """``reward.scorer=<cache>/scorer-<key>/scorer.pt`` shown as its stage key (and a list of
+    scorers as their keys)."""
+    key, value = override.split("=", 1)
+    paths = [v.strip(" '\"") for v in value.strip("[]").split(",")]
+    return f"{key.split('.')[-1]} " + ",".join(Path(v).parent.name for v in paths)
 
 
 def _digest(*parts: Any) -> str:
@@ -346,35 +354,45 @@ class Runner:
                 "dir": str(folder),
             }
 
-        shown = [x if not x.startswith("reward.scorer=") else "scorer " + _short(x) for x in reward]
+        shown = [_short(x) if x.startswith("reward.scorer") else x for x in reward]
         name = f"{recipe} {scenario} seed {seed} {' '.join(shown)}"
         return self._cached("train", name, key, compute)
 
-    def controller(self, name: str, scenario: str, seconds: float | None = None) -> dict:
-        """Mean evaluation metrics of a rule-based controller on the training protocol."""
+    def controller(
+        self, name: str, scenario: str, seconds: float | None = None, series: bool = False
+    ) -> dict:
+        """Mean evaluation metrics of a rule-based controller on the training protocol (with
+        ``series``: also the mask activation, queue and ATT over time, under ``"series"``)."""
         from recipes.config import compose_config
         from recipes.mappo import evaluate_controller
 
         b = self.budget
         horizon = seconds or b.seconds
         overrides = [f"env.scenario={scenario}", f"env.horizon={horizon}"]
-        key = _digest("controller", name, overrides, b.eval_seeds, self.code_env)
+        code = self.code_all if series else self.code_env  # the series reads c2t_reward's mask
+        key = _digest("controller", name, overrides, b.eval_seeds, series, code)
 
         def compute(folder: Path) -> dict:
             cfg = compose_config([*overrides, "reward=ext"])
-            return {"eval": evaluate_controller(name, cfg, list(b.eval_seeds))}
+            ev = evaluate_controller(name, cfg, list(b.eval_seeds), with_series=series)
+            return {"eval": ev}
 
         return self._cached("eval", f"{name} {scenario} {horizon:g} s", key, compute)["eval"]
 
-    def policy_eval(self, run: dict, scenario: str, seconds: float | None = None) -> dict:
+    def policy_eval(
+        self, run: dict, scenario: str, seconds: float | None = None, series: bool = False
+    ) -> dict:
         """A trained policy (``run`` from :meth:`train`) evaluated on another scenario or
-        horizon; ``{"error": ...}`` where its observations do not fit the scenario."""
+        horizon (``series`` as in :meth:`controller`); ``{"error": ...}`` where its
+        observations do not fit the scenario."""
         from recipes.config import compose_config
         from recipes.mappo import evaluate_policy
 
         b = self.budget
         horizon = seconds or b.seconds
-        key = _digest("policy_eval", run["dir"], scenario, horizon, b.eval_seeds, self.code_all)
+        key = _digest(
+            "policy_eval", run["dir"], scenario, horizon, b.eval_seeds, series, self.code_all
+        )
 
         def compute(folder: Path) -> dict:
             overrides = [*run["overrides"], f"env.scenario={scenario}", f"env.horizon={horizon}"]
@@ -382,7 +400,8 @@ class Runner:
             try:
                 # the shared weights in a policy built for this scenario's agents
                 policy = self._policy(run, cfg)
-                return {"eval": evaluate_policy(policy, cfg, list(b.eval_seeds))}
+                ev = evaluate_policy(policy, cfg, list(b.eval_seeds), with_series=series)
+                return {"eval": ev}
             except (RuntimeError, ValueError) as exc:  # the observation sizes differ
                 return {"eval": {"error": f"{type(exc).__name__}: {str(exc)[:160]}"}}
 
@@ -536,19 +555,16 @@ def suite_transfer(r: Runner, seeds: tuple[int, ...]) -> SuiteResult:
     src = r.scorer(source)
     tgt = r.scorer(target)
     threshold = r.controller("maxpressure", target)["att"]
-    arms: dict[str, list[str] | None] = {
+    arms: dict[str, list[str]] = {
         "ext-only": ["reward=ext"],
         "C2T zero-shot": _c2t(src),
         "C2T target scorer": _c2t(tgt),
-        "C2T (1% prefs)": _fine_tuned(r, src, target),
+        "C2T (1% prefs)": _fine_tuned(r, src, tgt),
         "Fusion (50/50)": _fusion(src, tgt),
     }
     header = ["method", "ATT (s)", "AQL", "AWT (s)", "frames to ATT <= threshold", "paper"]
     body, rows = [], []
     for label, reward in arms.items():
-        if reward is None:
-            body.append([label, "n/a", "n/a", "n/a", "not in c2t_reward yet", ""])
-            continue
         runs = [r.train(target, s, reward) for s in seeds]
         v = _rows_mean([run["eval"] for run in runs])
         reach = [frames_to_reach(run["history"], threshold) for run in runs]
@@ -569,34 +585,56 @@ def suite_transfer(r: Runner, seeds: tuple[int, ...]) -> SuiteResult:
         )
         rows.append({"method": label, "runs": [x["eval"] for x in runs], "frames_to": reach})
     note = [
-        f"Source scorer: {source}; RL on {target}; threshold: MaxPressure's ATT on {target}, "
+        f"Source scorer: {source}; RL on {target}; C2T (1% prefs): the source scorer "
+        f"fine-tuned on {r.budget.transfer_fraction:g} of the target's decisive labels; fusion: "
+        f"0.5 source + 0.5 target scorer. Threshold: MaxPressure's ATT on {target}, "
         f"{threshold:.1f} s (evaluated every {r.budget.eval_every} iterations)."
     ]
     return SuiteResult("transfer", [note, _table(header, body)], rows)
 
 
-def _fine_tuned(r: Runner, src, target: str) -> list[str] | None:
-    """The source scorer fine-tuned on 1 % of the target's labels, where c2t_reward can."""
-    try:
-        from c2t_reward.distil.preferences import fine_tune_labels  # noqa: F401
-    except ImportError:
-        return None
-    return None  # wired once the fine-tuning API has landed
+def _fine_tuned(r: Runner, src, tgt) -> list[str]:
+    """The source scorer fine-tuned on a seeded fraction of the target's decisive labels (the
+    paper's "1 % of preferences relabelled"; ``SuiteBudget.transfer_fraction``)."""
+    fraction = r.budget.transfer_fraction
+    key = _digest("finetune", src.scorer_key, tgt.scorer_key, fraction, r.code_all)
+
+    def compute(folder: Path) -> dict:
+        from c2t_reward.distil.preferences import fit_labels
+        from c2t_reward.distil.scorer import Scorer
+        from c2t_reward.observe.buffer import ObservationBuffer
+        from c2t_reward.prefer.labels import LabelSet
+
+        buffer = ObservationBuffer.load(tgt.buffer_path)
+        labels = LabelSet.load(tgt.labels_path)
+        init = Scorer.load(src.scorer_path)
+        result = fit_labels(buffer, labels, init=init, fraction=fraction, fraction_seed=0)
+        result.scorer.save(folder / "scorer.pt")
+        return {"path": str(folder / "scorer.pt"), "metrics": result.metrics}
+
+    info = r._cached("scorer", f"fine-tune on {fraction:g} of the target's labels", key, compute)
+    return ["reward=c2t", f"reward.scorer={info['path']}"]
 
 
-def _fusion(src, tgt) -> list[str] | None:
-    """The 50/50 fusion of the source and target scorers, where the reward config has it."""
-    from recipes.config import RewardConfig
-
-    if "fusion" not in RewardConfig.__dataclass_fields__:
-        return None
-    return None  # wired once the fusion config has landed
+def _fusion(src, tgt) -> list[str]:
+    """The 50/50 fusion of the source and target scorers (``conf/reward/c2t_fusion.yaml``)."""
+    return ["reward=c2t_fusion", f"reward.scorers=['{src.scorer_path}','{tgt.scorer_path}']"]
 
 
 def suite_stress(r: Runner, seeds: tuple[int, ...]) -> SuiteResult:
-    """Table stress: the surge and 24 h variants of each stress scenario."""
-    header = ["setting", "method", "ATT (s)", "AWT (s)", "oscillation", "TTC P10 (s)", "paper"]
-    body, rows = [], []
+    """Table stress: the surge and 24 h variants of each stress scenario, and the safety mask's
+    activation and the queues over time (a figure per scenario)."""
+    header = [
+        "setting",
+        "method",
+        "ATT (s)",
+        "AWT (s)",
+        "oscillation",
+        "TTC P10 (s)",
+        "mask active",
+        "paper ATT/AWT/osc.",
+    ]
+    body, rows, figures = [], [], []
     b = r.budget
     for scenario in r.scenarios.stress:
         scorer = r.scorer(scenario)
@@ -604,16 +642,19 @@ def suite_stress(r: Runner, seeds: tuple[int, ...]) -> SuiteResult:
             "MAPPO ext": [r.train(scenario, s, ["reward=ext"]) for s in seeds],
             "MAPPO c2t": [r.train(scenario, s, _c2t(scorer)) for s in seeds],
         }
+        panels: dict[str, dict[str, list[dict]]] = {}
         for setting, seconds in (("surge", b.surge_seconds), ("24h", b.day_seconds)):
             variant = f"{scenario}_{setting}"
             methods = {
-                "FixedTime": [r.controller("fixedtime", variant, seconds)],
-                "MaxPressure": [r.controller("maxpressure", variant, seconds)],
+                "FixedTime": [r.controller("fixedtime", variant, seconds, series=True)],
+                "MaxPressure": [r.controller("maxpressure", variant, seconds, series=True)],
             }
             for label, runs in policies.items():
-                methods[label] = [r.policy_eval(run, variant, seconds) for run in runs]
+                methods[label] = [r.policy_eval(run, variant, seconds, series=True) for run in runs]
+            panels[f"{variant} ({seconds:g} s)"] = methods
             for label, runs in methods.items():
                 v = _rows_mean(runs)
+                mask = [_overall_mask_rate(run.get("series")) for run in runs]
                 paper = PAPER_STRESS.get((setting, label))
                 body.append(
                     [
@@ -623,11 +664,29 @@ def suite_stress(r: Runner, seeds: tuple[int, ...]) -> SuiteResult:
                         _cell(v["awt"]),
                         _cell(v["oscillation"]),
                         _cell(v["ttc_p10"]),
+                        _cell(mask, 3),
                         " / ".join(f"{x:g}" for x in paper) if paper else "",
                     ]
                 )
                 rows.append({"setting": variant, "method": label, "runs": runs, "paper": paper})
-    return SuiteResult("stress", [_table(header, body)], rows)
+        figure = r.out / f"stress_{scenario}.png"
+        plot_series(panels, figure, f"{scenario}: stress variants ({len(seeds)} seeds)")
+        figures.append(figure)
+    note = [
+        "mask active: the share of (intersection, decision) pairs where the safety mask (TTC "
+        "P10 below reward.ttc_min or a harsh acceleration) was on, over the episode."
+    ]
+    return SuiteResult("stress", [note, _table(header, body)], rows, figures)
+
+
+def _overall_mask_rate(series: dict | None) -> float | None:
+    """The episode's mask activation from its binned series (decision-weighted)."""
+    if not series:
+        return None
+    rates, counts = series.get("mask_rate", []), series.get("decisions", [])
+    pairs = [(x, n) for x, n in zip(rates, counts, strict=False) if n and x == x]
+    total = sum(n for _, n in pairs)
+    return sum(x * n for x, n in pairs) / total if total else None
 
 
 def suite_ablation(r: Runner, seeds: tuple[int, ...]) -> SuiteResult:
@@ -778,6 +837,38 @@ def plot_curves(curves: dict[str, list[list[dict]]], path: Path, title: str) -> 
         ax.set_ylabel(label)
         ax.grid(alpha=0.3)
         ax.legend(fontsize=8)
+    fig.suptitle(title)
+    fig.tight_layout()
+    fig.savefig(path, dpi=110)
+    plt.close(fig)
+
+
+def plot_series(panels: dict[str, dict[str, list[dict]]], path: Path, title: str) -> None:
+    """Per setting (a column): the mask activation and the mean queue over time, a line per
+    method (the mean over its seeds' evaluations)."""
+    import matplotlib
+
+    matplotlib.use("Agg")
+    import matplotlib.pyplot as plt
+    import numpy as np
+
+    fig, axes = plt.subplots(2, len(panels), figsize=(5.5 * len(panels), 6), squeeze=False)
+    for col, (setting, methods) in enumerate(panels.items()):
+        for row, (key, label) in enumerate((("mask_rate", "mask active"), ("queue", "queue"))):
+            ax = axes[row][col]
+            for method, runs in methods.items():
+                series = [run.get("series") for run in runs if run.get("series")]
+                if not series:
+                    continue
+                n = min(len(x["time"]) for x in series)
+                t = np.asarray(series[0]["time"][:n], dtype=float) / 3600.0
+                y = np.nanmean([np.asarray(x[key][:n], dtype=float) for x in series], axis=0)
+                ax.plot(t, y, label=method, lw=1.2)
+            ax.set_title(f"{setting}: {label}", fontsize=9)
+            ax.set_xlabel("time (h)")
+            ax.grid(alpha=0.3)
+            if row == 0 and col == 0:
+                ax.legend(fontsize=7)
     fig.suptitle(title)
     fig.tight_layout()
     fig.savefig(path, dpi=110)

@@ -114,6 +114,8 @@ class ScorerStages:
     metrics: dict  # the scorer's fit metrics
     judge_model_id: str
     timings: dict[str, float]  # seconds of each stage (as first computed)
+    buffer_path: Path | None = None  # stage 1's records (``buffer.npz``)
+    labels_path: Path | None = None  # stage 2's decisive labels (``labels.npz``)
 
 
 def scorer_stages(
@@ -264,6 +266,8 @@ def scorer_stages(
         metrics=st_scorer.info()["metrics"],
         judge_model_id=the_judge.model_id,
         timings=timings,
+        buffer_path=st_collect.dir / "buffer.npz",
+        labels_path=st_label.dir / "labels.npz",
     )
 
 

@@ -61,7 +61,7 @@ def test_every_suite_writes_its_tables_and_figures(quick):
     transfer = results["transfer"].tables[-1]
     paper_rows = list(paper_suite.PAPER_TRANSFER)
     assert _column(transfer, 0) == [*paper_rows[:2], "C2T target scorer", *paper_rows[2:]]
-    stress = results["stress"].tables[0]
+    stress = results["stress"].tables[-1]
     assert sorted(set(_column(stress, 0))) == ["grid_3x4_24h (1800 s)", "grid_3x4_surge (1500 s)"]
     assert _column(stress, 1)[:4] == ["FixedTime", "MaxPressure", "MAPPO ext", "MAPPO c2t"]
     scale = results["scale"].tables[0]
