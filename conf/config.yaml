@@ -7,6 +7,7 @@ defaults:
   - algo: mappo          # mappo | ippo
   - experiment: default  # default | smoke | paper
   - logger: csv          # csv | tensorboard
+  - override hydra/launcher: local  # -m runs: local (joblib, parallel) | slurm | ray | basic
   - _self_
 
 hydra:
