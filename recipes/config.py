@@ -104,6 +104,9 @@ class AlgoConfig:
     # env.decision=phase_switch: learn from each agent's decisions only, a semi-MDP (discount
     # per delta_time of the decision interval; recipes.smdp); false: every step a transition
     semi_mdp: bool = True
+    # local: TorchRL's Collector over the learner's env; ray: ray.num_workers Ray actors, each
+    # with its own batched env, the weights broadcast every iteration (recipes/collectors.py)
+    collector: str = "local"
 
 
 @dataclass
@@ -132,6 +135,16 @@ class LoggerConfig:
 
 
 @dataclass
+class RayConfig:
+    """The Ray cluster of ``algo.collector=ray`` (recipes/collectors.py)."""
+
+    address: str | None = None  # null: a local Ray for the run on 127.0.0.1; auto / host:port: join
+    num_workers: int = 2  # collecting actors (each env.num_envs copies); frames split over them
+    num_cpus: int | None = None  # CPUs of the local Ray (null: one per worker); unused with address
+    cpus_per_worker: float = 1.0  # CPUs Ray reserves for each worker actor
+
+
+@dataclass
 class Config:
     """The full config of ``python -m recipes.mappo``."""
 
@@ -140,6 +153,7 @@ class Config:
     algo: AlgoConfig = field(default_factory=AlgoConfig)
     experiment: ExperimentConfig = field(default_factory=ExperimentConfig)
     logger: LoggerConfig = field(default_factory=LoggerConfig)
+    ray: RayConfig = field(default_factory=RayConfig)
 
 
 def register_configs() -> None:
@@ -171,3 +185,6 @@ def validate_config(cfg) -> None:
         ConfigError: Naming the key (``env.decision must be one of ...``).
     """
     EnvOptions.of(cfg.env, prefix="env.")
+    from recipes.collectors import collector_workers
+
+    collector_workers(cfg)  # algo.collector and ray.num_workers

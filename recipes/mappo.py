@@ -55,6 +55,7 @@ from omegaconf import DictConfig, OmegaConf
 from c2t_env.errors import C2TError
 from c2t_env.files import atomic_write, atomic_write_text
 from c2t_env.options import EnvOptions
+from recipes.collectors import collector_metrics, collector_workers, make_collector
 from recipes.config import AlgoConfig, EnvConfig, RewardConfig, register_configs
 
 GROUP = "tls"  # TorchRL groups agents tls_0..tls_{n-1} into one group "tls"
@@ -512,8 +513,9 @@ def episode_steps(env_cfg) -> int | None:
 
 def batch_frames(cfg: DictConfig) -> int:
     """Frames (env steps of one copy, summed over the copies) per iteration: ``algo.sample_size``
-    rounded up to a whole number of batch steps (and of episodes in the ``fixed`` mode)."""
-    copies = int(cfg.env.num_envs)
+    rounded up to a whole number of batch steps (and of episodes in the ``fixed`` mode); with
+    ``algo.collector=ray`` the copies are those of all ``ray.num_workers`` workers."""
+    copies = int(cfg.env.num_envs) * collector_workers(cfg)  # with Ray: all workers' copies
     if copies < 1:
         raise RecipeError(f"env.num_envs must be >= 1, got {copies}")
     if int(cfg.algo.sample_size) < 1:
@@ -556,7 +558,6 @@ def train(cfg: DictConfig, out_dir: str | Path | None = None) -> TrainResult:
         cfg: The composed config.
         out_dir: Output directory (default: ``experiment.out_dir``).
     """
-    from torchrl.collectors import Collector
     from torchrl.data import (
         LazyTensorStorage,
         RandomSampler,
@@ -633,13 +634,8 @@ def train(cfg: DictConfig, out_dir: str | Path | None = None) -> TrainResult:
         return TrainResult(out_dir, final, logger.rows, policy, frames)
 
     remaining = frames_per_batch * (int(exp.iterations) - start_iter)
-    collector = Collector(
-        env,
-        policy,
-        frames_per_batch=frames_per_batch,
-        total_frames=remaining,
-        reset_at_each_iter=True,
-        auto_register_policy_transforms=False,
+    collector, wrapper = make_collector(
+        cfg, env, policy, frames_per_batch=frames_per_batch, total_frames=remaining, wrapper=wrapper
     )
     if exp.resume:
         _set_rng_state(ckpt["rng"])
@@ -710,6 +706,7 @@ def train(cfg: DictConfig, out_dir: str | Path | None = None) -> TrainResult:
         metrics["charts/SPS"] = batch.numel() / max(t_updated - t_iter, 1e-9)
         metrics["charts/collect_SPS"] = batch.numel() / max(t_collected - t_iter, 1e-9)
         metrics["charts/iteration"] = it
+        metrics.update(collector_metrics(collector))
         if wrapper is not None:
             metrics["c2t/lambda"] = float(wrapper.lam)
             infos = batch["next", GROUP, "info"]
@@ -769,6 +766,7 @@ RESUME_FREE_KEYS: tuple[str, ...] = (
     "experiment.threads",
     "experiment.allow_config_change",
     "logger",
+    "ray.address",
 )
 
 
