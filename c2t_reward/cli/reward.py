@@ -5,7 +5,9 @@ entry point); ``python -m c2t_reward.cli.reward ...`` runs them on their own thr
 
 * ``c2t collect``: roll out a controller on a scenario and write the observation buffer (.npz).
 * ``c2t label``: sample caption pairs from a buffer, label them with a judge under a prompt
-  through the SQLite label store (resumable), print a summary and write the label set (.npz).
+  through the SQLite label store (resumable), print a summary and write the label set (.npz);
+  ``--shard K/N`` labels one shard of the pairs (N labellers split the work).
+* ``c2t merge-labels``: merge label stores (e.g. one per shard) into a new one.
 
 Errors a user can cause print ``error: <message>`` on stderr and exit with code 2, without a
 traceback. Heavy modules are imported inside the command functions.
@@ -135,17 +137,21 @@ def _fmt(value: float, percent: bool = False) -> str:
     return f"{100 * value:.1f} %" if percent else f"{value:g}"
 
 
-def default_labelset_path(db: str | Path, prompt: str, judge: str) -> Path:
-    """Where ``c2t label`` writes the label set: next to the db, named by prompt and judge."""
+def default_labelset_path(
+    db: str | Path, prompt: str, judge: str, shard: tuple[int, int] | None = None
+) -> Path:
+    """Where ``c2t label`` writes the label set: next to the db, named by prompt and judge
+    (and shard, ``...shard0of4.labelset.npz``, so shards sharing a store do not collide)."""
     db = Path(db)
     prompt_stem = Path(prompt).stem
-    return db.with_name(f"{db.stem}.{prompt_stem}.{judge}.labelset.npz")
+    part = "" if shard is None else f".shard{shard[0]}of{shard[1]}"
+    return db.with_name(f"{db.stem}.{prompt_stem}.{judge}{part}.labelset.npz")
 
 
 def cmd_label(args: argparse.Namespace) -> int:
     """``c2t label``: sample pairs, label them through the store, summarise, save the set."""
     from c2t_reward.observe.buffer import ObservationBuffer
-    from c2t_reward.prefer.labels import LabelStore, label_pairs
+    from c2t_reward.prefer.labels import LabelStore, label_pairs, parse_shard
     from c2t_reward.prefer.pairs import PairConfig, sample_pairs
     from c2t_reward.prefer.prompts import load_prompt
     from c2t_reward.records import RewardError
@@ -153,6 +159,7 @@ def cmd_label(args: argparse.Namespace) -> int:
     for export in args.export or []:  # checked before any work is done
         if not export.endswith((".parquet", ".csv")):
             raise RewardError(f"--export {export}: expected a .parquet or .csv file name")
+    shard = parse_shard(args.shard) if args.shard else None
     timings: dict[str, float] = {}
     t0 = time.perf_counter()
     buffer = ObservationBuffer.load(args.buffer)
@@ -189,11 +196,16 @@ def cmd_label(args: argparse.Namespace) -> int:
                 both_orders=not args.one_order,
                 progress=not args.quiet,
                 batch_size=args.batch_size,
+                shard=shard,
             )
         timings["label"] = time.perf_counter() - t0
     finally:
         judge.close()
-    out = Path(args.out) if args.out else default_labelset_path(args.db, args.prompt, args.judge)
+    out = (
+        Path(args.out)
+        if args.out
+        else default_labelset_path(args.db, args.prompt, args.judge, shard)
+    )
     labels.save(out)
     if args.export:
         with LabelStore(args.db) as store:
@@ -205,6 +217,7 @@ def cmd_label(args: argparse.Namespace) -> int:
 
     stats = labels.stats
     assert stats is not None
+    tp = labels.metadata["throughput"]
     from rich.table import Table
 
     table = Table(title=f"labels: judge {stats.judge}, prompt {stats.prompt}", show_header=False)
@@ -212,6 +225,7 @@ def cmd_label(args: argparse.Namespace) -> int:
     table.add_column("value", overflow="fold")
     for key, value in (
         ("records", str(len(buffer))),
+        ("shard", args.shard or "all pairs"),
         ("pairs", str(stats.pairs)),
         ("same-junction time-shift pairs", f"{int(pairs.window.sum())}"),
         ("questions (both orders)" if stats.both_orders else "questions", str(stats.questions)),
@@ -221,6 +235,17 @@ def cmd_label(args: argparse.Namespace) -> int:
         ("order agreement", _fmt(stats.order_agreement, True)),
         ("balance (share of 1, first order)", _fmt(stats.balance, True)),
         ("model id", stats.model_id),
+        (
+            "throughput",
+            f"{tp['questions_asked']} asked in {tp['wall_s']:.2f} s "
+            f"({tp['labels_per_s']:.2f} labels/s), {tp['calls']} judge calls",
+        ),
+        (
+            "tokens in / out",
+            f"{tp['prompt_tokens']} / {tp['completion_tokens']}"
+            if tp["usage_reported"]
+            else "n/a (the judge reports no usage)",
+        ),
         ("label store", str(args.db)),
         ("label set", str(out)),
         (
@@ -234,9 +259,40 @@ def cmd_label(args: argparse.Namespace) -> int:
     return 0
 
 
+def cmd_merge_labels(args: argparse.Namespace) -> int:
+    """``c2t merge-labels``: merge label stores into a new one, duplicates resolved by key."""
+    from c2t_reward.prefer.labels import LabelStore, merge_stores
+
+    report = merge_stores(args.out, args.inputs, on_conflict=args.on_conflict)
+    with LabelStore(args.out) as store:
+        runs = store.runs()
+    asked = sum(int(r.get("questions_asked", 0)) for r in runs)
+    tokens_in = sum(int(r.get("prompt_tokens", 0)) for r in runs)
+    tokens_out = sum(int(r.get("completion_tokens", 0)) for r in runs)
+    calls = sum(int(r.get("calls", 0)) for r in runs)
+    from rich.table import Table
+
+    table = Table(title=f"merged label store {args.out}", show_header=False)
+    table.add_column("quantity")
+    table.add_column("value", overflow="fold")
+    for key, value in (
+        ("inputs", ", ".join(report["inputs"])),
+        ("rows read", str(report["rows_read"])),
+        ("labels written", str(report["labels"])),
+        ("duplicates (same verdict) dropped", str(report["duplicates"])),
+        (f"conflicting keys ({args.on_conflict})", str(report["conflicts"])),
+        ("labelling runs", str(report["runs"])),
+        ("questions asked / judge calls", f"{asked} / {calls}"),
+        ("tokens in / out", f"{tokens_in} / {tokens_out}"),
+    ):
+        table.add_row(key, value)
+    _console().print(table)
+    return 0
+
+
 # ------------------------------------------------------------------------------------ parser
 def register(subparsers: argparse._SubParsersAction) -> None:
-    """Add ``collect`` and ``label`` to the ``c2t`` command parser.
+    """Add ``collect``, ``label`` and ``merge-labels`` to the ``c2t`` command parser.
 
     Each command's function is stored as ``handler`` (``args.handler(args)`` returns the exit
     code and handles the reward layer's user errors itself).
@@ -327,12 +383,43 @@ def register(subparsers: argparse._SubParsersAction) -> None:
         metavar="FILE",
         help="also export the whole label store to FILE (.parquet or .csv; repeatable)",
     )
+    lab.add_argument(
+        "--shard",
+        metavar="K/N",
+        default=None,
+        help="label only shard K (0-based) of N of the sampled pairs (by a hash of the pair's "
+        "captions): N labellers, each with its own K, split the work into one shared store or "
+        "N stores joined by c2t merge-labels",
+    )
     lab.add_argument("--one-order", action="store_true", help="ask each pair in one order only")
     lab.add_argument("--batch-size", type=int, default=32, help="questions per store commit")
     lab.add_argument("--quiet", action="store_true", help="no progress bar")
     # test-only: seconds the rubric judge sleeps per judgment (plays a slow judge)
     lab.add_argument("--judge-sleep", type=float, default=0.0, help=argparse.SUPPRESS)
     lab.set_defaults(handler=cmd_label)
+
+    merge = subparsers.add_parser(
+        "merge-labels",
+        help="merge label stores (e.g. one per --shard) into a new store",
+        description=(
+            "Merge SQLite label stores into the new store OUT. Labels are keyed by the question "
+            "and the judge configuration (prompt, judge, model and settings, caption schema): "
+            "a key in several stores with the same verdict is kept once; a key with different "
+            "verdicts is resolved by --on-conflict. The stores' run counters (calls, tokens, "
+            "labels/s) are copied. Then `c2t label --db OUT` with the unsharded options writes "
+            "the whole label set without asking again."
+        ),
+    )
+    merge.add_argument("out", help="the merged store to create (must not exist)")
+    merge.add_argument("inputs", nargs="+", help="the label stores to merge")
+    merge.add_argument(
+        "--on-conflict",
+        choices=["first", "undecided", "error"],
+        default="first",
+        help="a key answered differently: keep the earliest answer (first, default), store it "
+        "as undecided (0) or refuse to merge (error)",
+    )
+    merge.set_defaults(handler=cmd_merge_labels)
 
 
 def build_parser() -> argparse.ArgumentParser:

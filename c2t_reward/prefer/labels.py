@@ -15,6 +15,25 @@ written in one ``INSERT OR IGNORE`` transaction, so:
 * several processes may write at once (WAL mode, a busy timeout, ``BEGIN IMMEDIATE``); two that
   answer the same question keep the first answer.
 
+Sharding and merging
+--------------------
+``label_pairs(..., shard=(k, n))`` labels only the pairs of shard ``k`` of ``n``
+(:func:`shard_of`: a sha256 of the pair's two captions, sorted, so both orders of a pair, and
+every judge and labeller, put it in the same shard). N labellers on N machines each take one
+shard, into one shared store or into N stores; :func:`merge_stores` joins N stores into a new
+one, resolving duplicates by key (the key already names the prompt, judge, model and settings,
+so equal keys are the same question put to the same judge configuration):
+
+* same key, same verdict: one row is kept (the earliest answer);
+* same key, different verdicts (a judge sampling above temperature 0, or two labellers of the
+  same shard racing in separate stores), by ``on_conflict``: ``first`` (default) keeps the
+  earliest answer, as a shared store does when two labellers answer at once; ``undecided``
+  stores 0, so that neither answer makes the pair decisive; ``error`` refuses to merge.
+
+Each run of :func:`label_pairs` appends its throughput and cost counters (questions asked,
+judge calls, prompt and completion tokens where the server reports usage, labels/s, the
+shard) to the store's ``runs`` table (:meth:`LabelStore.runs`); a merge copies them.
+
 Preference set
 --------------
 :func:`label_pairs` asks every sampled pair ``(a, b)`` as ``(c_a, c_b)`` and, by default, also as
@@ -108,6 +127,11 @@ CREATE TABLE IF NOT EXISTS labels (
 );
 CREATE INDEX IF NOT EXISTS labels_pair_key ON labels (pair_key);
 CREATE TABLE IF NOT EXISTS meta (key TEXT PRIMARY KEY, value TEXT NOT NULL);
+CREATE TABLE IF NOT EXISTS runs (  -- one row per labelling run: throughput and cost counters
+    id INTEGER PRIMARY KEY AUTOINCREMENT,
+    started REAL NOT NULL,         -- unix time
+    counters TEXT NOT NULL         -- JSON: see label_pairs (calls, tokens, labels/s, shard, ...)
+);
 CREATE TABLE IF NOT EXISTS in_flight (  -- questions a labeller is asking now (see claim)
     key TEXT PRIMARY KEY,
     owner TEXT NOT NULL,           -- host:pid:random of the labeller
@@ -154,6 +178,33 @@ def pair_key(
     """The key shared by both orders of a question (its captions sorted)."""
     lo, hi = sorted((caption_1, caption_2))
     return label_key(prompt_sha256, judge_name, model_id, schema_hash, lo, hi)
+
+
+def parse_shard(text: str) -> tuple[int, int]:
+    """``"K/N"`` as ``(k, n)``: shard ``k`` (0-based) of ``n``.
+
+    Raises:
+        LabelError: Not two integers with ``0 <= k < n``.
+    """
+    k_text, sep, n_text = str(text).partition("/")
+    try:
+        k, n = int(k_text), int(n_text)
+    except ValueError:
+        k, n = -1, 0
+    if not sep or not 0 <= k < n:
+        raise LabelError(f"--shard {text}: expected K/N with 0 <= K < N, e.g. 0/4 ... 3/4")
+    return k, n
+
+
+def shard_of(caption_1: str, caption_2: str, n: int) -> int:
+    """The shard (``0 .. n-1``) of the pair of ``caption_1`` and ``caption_2``.
+
+    A sha256 of the two captions, sorted and length-prefixed: the same for both orders, for
+    every judge and prompt, and on every machine.
+    """
+    lo, hi = sorted((caption_1, caption_2))
+    digest = hashlib.sha256(f"{len(lo)}:{lo};{len(hi)}:{hi};".encode()).digest()
+    return int.from_bytes(digest[:8], "big") % int(n)
 
 
 @dataclass(frozen=True)
@@ -326,6 +377,19 @@ class LabelStore:
         """Every stored label, in insertion order."""
         cols = ",".join(_COLUMNS)
         return [LabelRow(*r) for r in self._db.execute(f"SELECT {cols} FROM labels ORDER BY rowid")]
+
+    def record_run(self, counters: dict[str, Any]) -> None:
+        """Append one labelling run's counters (JSON-serialisable) to the ``runs`` table."""
+        started = float(counters.get("started", time.time()))
+        self._db.execute(
+            "INSERT INTO runs (started, counters) VALUES (?, ?)",
+            (started, json.dumps(counters, sort_keys=True)),
+        )
+
+    def runs(self) -> list[dict[str, Any]]:
+        """The counters of every labelling run recorded in this store, oldest first."""
+        sql = "SELECT counters FROM runs ORDER BY started, id"
+        return [json.loads(text) for (text,) in self._db.execute(sql)]
 
     # ------------------------------------------------------------------ export
     def _table(self) -> Any:
@@ -628,6 +692,7 @@ def label_pairs(
     batch_size: int = 32,
     claim_timeout_s: float = CLAIM_TIMEOUT_S,
     poll_s: float = 0.5,
+    shard: tuple[int, int] | None = None,
 ) -> LabelSet:
     """Label ``pairs`` with ``judge`` under ``prompt``, through the store (resumable).
 
@@ -645,9 +710,15 @@ def label_pairs(
             this is taken to be a dead labeller's, and its questions are asked again.
         poll_s: Seconds between two looks at the store while the questions left are being
             asked by another labeller.
+        shard: ``(k, n)``: label only the pairs of shard ``k`` of ``n`` (:func:`shard_of`).
 
     Returns:
-        The :class:`LabelSet` (decisive pairs, template weights, all answers and statistics).
+        The :class:`LabelSet` (decisive pairs, template weights, all answers and statistics);
+        its ``metadata["throughput"]`` holds this run's counters, also appended to the
+        store's ``runs`` table: ``questions_asked``, ``calls``, ``prompt_tokens``,
+        ``completion_tokens`` and ``usage_reported`` (from the judge's ``counters()``, where
+        it has them: the openai judge counts the server's ``usage``), ``wall_s`` (asking),
+        ``labels_per_s`` (questions asked per second of it), ``shard``, ``host``, ``started``.
 
     Raises:
         LabelError: Pairs outside the buffer, a bad batch size or a bad judge answer.
@@ -666,6 +737,15 @@ def label_pairs(
         schema = buffer.schema_hash
         ident = (prompt.sha256, judge.name, judge.model_id, schema)
         cap = buffer.captions
+        if shard is not None:
+            k_shard, n_shard = shard
+            if not 0 <= int(k_shard) < int(n_shard):
+                raise LabelError(f"shard: expected (k, n) with 0 <= k < n, got {shard!r}")
+            mine = [
+                shard_of(str(cap[i]), str(cap[j]), n_shard) == k_shard
+                for i, j in zip(a.tolist(), b.tolist(), strict=True)
+            ]
+            a, b = a[np.asarray(mine, dtype=bool)], b[np.asarray(mine, dtype=bool)]
         questions: dict[str, tuple[str, str]] = {}
         first_keys, second_keys = [], []
         for i, j in zip(a.tolist(), b.tolist(), strict=True):
@@ -688,6 +768,9 @@ def label_pairs(
             )
         pending = list(todo)
         asked_total = 0
+        started = time.time()
+        t_ask = time.perf_counter()
+        before = _judge_counters(judge)
         try:
             while pending:
                 asked = 0
@@ -710,6 +793,24 @@ def label_pairs(
             store.release()
             if bar is not None:
                 bar.close()
+        wall_s = time.perf_counter() - t_ask
+        after = _judge_counters(judge)
+        throughput: dict[str, Any] = {
+            k: after.get(k, 0) - before.get(k, 0)
+            for k in ("calls", "prompt_tokens", "completion_tokens", "usage_reported")
+        }
+        throughput |= {
+            "questions_asked": asked_total,
+            "wall_s": wall_s,
+            "labels_per_s": asked_total / wall_s if asked_total and wall_s > 0 else 0.0,
+            "shard": None if shard is None else f"{shard[0]}/{shard[1]}",
+            "judge": judge.name,
+            "model_id": judge.model_id,
+            "prompt": prompt.name,
+            "host": socket.gethostname(),
+            "started": started,
+        }
+        store.record_run(throughput)
         # Another process may have answered first: the store's answer is the one that counts.
         final = store.get_many(list(questions))
     finally:
@@ -765,7 +866,9 @@ def label_pairs(
         "n_observations": len(buffer),
         "buffer_sha256": buffer.fingerprint,
         "pairs": pairs.describe(),
+        "shard": None if shard is None else [int(shard[0]), int(shard[1])],
         "stats": asdict(stats),
+        "throughput": throughput,
     }
     return LabelSet(
         a_idx=a[idx],
@@ -795,6 +898,97 @@ def _alive(owner: str) -> bool:
     except PermissionError:  # another user's process: alive
         return True
     return True
+
+
+def _judge_counters(judge: Judge) -> dict[str, int]:
+    """The judge's running call and token counters (none for judges that keep none)."""
+    counters = getattr(judge, "counters", None)
+    return dict(counters()) if callable(counters) else {}
+
+
+#: The values of :func:`merge_stores`' ``on_conflict``.
+ON_CONFLICT = ("first", "undecided", "error")
+
+
+def merge_stores(
+    out: str | os.PathLike, inputs: Sequence[str | os.PathLike], on_conflict: str = "first"
+) -> dict[str, Any]:
+    """Merge label stores into the new store ``out`` (see "Sharding and merging" above).
+
+    Args:
+        out: The merged store; must not exist yet.
+        inputs: The stores to merge (at least one).
+        on_conflict: What a key answered differently in two stores gets: ``first`` (the
+            earliest answer; on equal times the earlier input's), ``undecided`` (0) or ``error``.
+
+    Returns:
+        ``{"inputs", "rows_read", "labels", "duplicates", "conflicts", "runs"}``: rows read
+        from all inputs, labels written, duplicate rows with the same verdict dropped, keys
+        with differing verdicts, and run records copied.
+
+    Raises:
+        LabelError: ``out`` exists or is one of the inputs, no input, a missing input, an
+            unknown ``on_conflict``, or a conflict with ``on_conflict="error"`` (naming the
+            key, its captions' judge and the stores).
+    """
+    if on_conflict not in ON_CONFLICT:
+        raise LabelError(
+            f"on_conflict: expected one of {', '.join(ON_CONFLICT)}, got {on_conflict!r}"
+        )
+    out = Path(out)
+    paths = [Path(p) for p in inputs]
+    if not paths:
+        raise LabelError("merge: no input label store given")
+    if out.exists():
+        raise LabelError(f"{out}: exists; merge writes a new store (pass an existing one as input)")
+    for path in paths:
+        if not path.is_file():
+            raise LabelError(f"{path}: no such label store")
+    chosen: dict[str, tuple[LabelRow, int]] = {}  # key -> (row, index of its input)
+    conflicts: dict[str, set[int]] = {}
+    rows_read = duplicates = 0
+    runs: list[dict[str, Any]] = []
+    for index, path in enumerate(paths):
+        with LabelStore(path) as store:
+            rows = store.rows()
+            runs.extend(store.runs())
+        rows_read += len(rows)
+        for row in rows:
+            seen = chosen.get(row.key)
+            if seen is None:
+                chosen[row.key] = (row, index)
+                continue
+            kept, kept_index = seen
+            if kept.verdict == row.verdict:
+                duplicates += 1
+            else:
+                conflicts.setdefault(row.key, {kept.verdict}).add(row.verdict)
+                if on_conflict == "error":
+                    raise LabelError(
+                        f"merge: key {row.key[:12]}... (judge {row.judge}, {row.model_id}) has "
+                        f"verdict {kept.verdict} in {paths[kept_index]} and {row.verdict} in "
+                        f"{path}; merge with on_conflict first or undecided"
+                    )
+            if row.created < kept.created:
+                chosen[row.key] = (row, index)
+    merged = []
+    for key, (row, _) in chosen.items():
+        if key in conflicts and on_conflict == "undecided":
+            row = LabelRow(**{**asdict(row), "verdict": 0})
+        merged.append(row)
+    merged.sort(key=lambda r: (r.created, r.key))
+    with LabelStore(out) as store:
+        store.put_many(merged)
+        for run in sorted(runs, key=lambda r: r.get("started", 0.0)):
+            store.record_run(run)
+    return {
+        "inputs": [str(p) for p in paths],
+        "rows_read": rows_read,
+        "labels": len(merged),
+        "duplicates": duplicates,
+        "conflicts": len(conflicts),
+        "runs": len(runs),
+    }
 
 
 def _ask(keys, questions, judge, prompt, ident, schema) -> list[LabelRow]:
@@ -829,6 +1023,7 @@ def _ask(keys, questions, judge, prompt, ident, schema) -> list[LabelRow]:
 
 __all__ = [
     "LABELSET_FORMAT",
+    "ON_CONFLICT",
     "STORE_VERSION",
     "TEMPLATE_TTC_LOW",
     "LabelError",
@@ -839,7 +1034,10 @@ __all__ = [
     "caption_signature",
     "label_key",
     "label_pairs",
+    "merge_stores",
     "pair_key",
     "pair_template",
+    "parse_shard",
+    "shard_of",
     "template_weights",
 ]

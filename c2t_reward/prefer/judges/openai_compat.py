@@ -178,6 +178,8 @@ class OpenAIJudge(Judge):
         self._in_flight = 0
         self.peak_in_flight = 0
         """Most requests that were in flight at once (for checking the concurrency bound)."""
+        self._counters = {"calls": 0, "prompt_tokens": 0, "completion_tokens": 0}
+        self._counters |= {"usage_reported": 0, "retries": 0}
 
     @property
     def model_id(self) -> str:
@@ -261,7 +263,9 @@ class OpenAIJudge(Judge):
                     self._counting(),
                     urllib.request.urlopen(request, timeout=self.timeout_s) as response,
                 ):
-                    return json.loads(response.read().decode("utf-8"))
+                    reply = json.loads(response.read().decode("utf-8"))
+                self._count_usage(reply)
+                return reply
             except urllib.error.HTTPError as exc:
                 detail = _error_detail(exc)
                 last_status, last_error = exc.code, f"HTTP {exc.code}: {detail}"
@@ -282,6 +286,8 @@ class OpenAIJudge(Judge):
                     url=self.url,
                 ) from None
             if attempt + 1 < attempts:
+                with self._lock:
+                    self._counters["retries"] += 1
                 delay = min(self.max_backoff_s, self.backoff_s * 2.0**attempt)
                 if retry_after is not None:
                     delay = min(self.max_backoff_s, max(delay, retry_after))
@@ -299,6 +305,25 @@ class OpenAIJudge(Judge):
             url=self.url,
             status=last_status,
         )
+
+    def counters(self) -> dict[str, int]:
+        """Running totals since the judge was made: ``calls`` (answered requests),
+        ``prompt_tokens`` and ``completion_tokens`` (summed from the replies' ``usage``, which
+        OpenAI, vLLM and llama.cpp's server send), ``usage_reported`` (replies that had it) and
+        ``retries`` (failed attempts tried again)."""
+        with self._lock:
+            return dict(self._counters)
+
+    def _count_usage(self, reply: Any) -> None:
+        usage = reply.get("usage") if isinstance(reply, dict) else None
+        with self._lock:
+            self._counters["calls"] += 1
+            if isinstance(usage, dict):
+                self._counters["usage_reported"] += 1
+                for key in ("prompt_tokens", "completion_tokens"):
+                    value = usage.get(key)
+                    if isinstance(value, int) and value >= 0:
+                        self._counters[key] += value
 
     @contextlib.contextmanager
     def _counting(self) -> Any:
