@@ -392,6 +392,61 @@ def test_openai_judge_many_bounds_its_concurrency(server_url: str) -> None:
     print(f"server (completions) answers: {verdicts}")
 
 
+def test_two_shards_against_the_server_merge_to_the_unsharded_run(
+    server_url: str, tmp_path: Path
+) -> None:
+    """Two labellers (``shard`` 0/2 and 1/2) against the llama.cpp server, each into its own
+    store, merged: the same keys and verdicts as one unsharded run, and the server's usage
+    counted (one order per pair: 10 questions in all, the server being slow on busy cores)."""
+    from c2t_reward.observe.buffer import ObservationBuffer
+    from c2t_reward.prefer.labels import LabelStore, label_pairs, merge_stores
+    from c2t_reward.prefer.pairs import PairConfig, sample_pairs
+    from c2t_reward.prefer.prompts import load_prompt
+    from c2t_reward.records import random_records
+
+    buffer = ObservationBuffer.from_records(random_records(24, seed=5), 0, {"scenario": "synth"})
+    pairs = sample_pairs(buffer, 5, PairConfig(), seed=0)
+    (tmp_path / "test.txt").write_text(PROMPT)
+    prompt = load_prompt(tmp_path / "test.txt")
+
+    def judge() -> OpenAIJudge:
+        return OpenAIJudge(
+            server_url,
+            SERVER_MODEL,
+            endpoint="completions",
+            answer_cue="\nAnswer: ",
+            concurrency=2,
+            timeout_s=60,
+        )
+
+    def rows(path: Path) -> dict[str, int]:
+        with LabelStore(path) as store:
+            return {r.key: r.verdict for r in store.rows()}
+
+    shards = [
+        label_pairs(
+            buffer, pairs, judge(), prompt, tmp_path / f"s{k}.sqlite", False, False, shard=(k, 2)
+        )
+        for k in range(2)
+    ]
+    assert sum(len(s.pair_a) for s in shards) == len(pairs)
+    full = label_pairs(buffer, pairs, judge(), prompt, tmp_path / "full.sqlite", False, False)
+    report = merge_stores(
+        tmp_path / "merged.sqlite", [tmp_path / "s0.sqlite", tmp_path / "s1.sqlite"]
+    )
+    assert report["duplicates"] == 0 and report["conflicts"] == 0
+    merged, unsharded = rows(tmp_path / "merged.sqlite"), rows(tmp_path / "full.sqlite")
+    assert merged.keys() == unsharded.keys() and len(merged) == full.stats.questions
+    assert merged == unsharded  # temperature 0: the same answers
+    for part in (*shards, full):
+        tp = part.metadata["throughput"]
+        assert tp["calls"] == tp["questions_asked"] == part.stats.questions
+        assert tp["usage_reported"] == tp["calls"]  # llama.cpp's server sends usage
+        assert tp["prompt_tokens"] > 100 * tp["calls"] and tp["completion_tokens"] == tp["calls"]
+    with LabelStore(tmp_path / "merged.sqlite") as store:
+        assert [r["shard"] for r in store.runs()] == ["0/2", "1/2"]
+
+
 def test_openai_judge_wrong_port_is_a_quick_clear_error() -> None:
     port = _free_port()  # nothing listens there
     judge = OpenAIJudge(
