@@ -6,7 +6,11 @@ Groups (each option also has a YAML file under ``conf/<group>/`` that names its 
 * ``reward``: ``ext`` (the env reward only) or ``c2t`` and its ablations (:class:`RewardConfig`);
 * ``algo``: ``mappo`` (centralised critic) or ``ippo`` (decentralised) (:class:`AlgoConfig`);
 * ``experiment``: seeds, budget, evaluation, checkpoints (:class:`ExperimentConfig`);
-* ``logger``: ``csv`` or ``tensorboard`` (:class:`LoggerConfig`).
+* ``logger``: ``csv`` or ``tensorboard`` (:class:`LoggerConfig`);
+* ``ray`` (a node, not a group): the Ray cluster of ``algo.collector=ray`` (:class:`RayConfig`).
+
+``-m`` sweeps run through the launcher of ``hydra/launcher`` (``conf/hydra/launcher/``: ``local``,
+the joblib launcher and the default; ``slurm``; ``ray``).
 
 Derived values (frames per batch rounded to whole episodes, minibatch counts) are computed in
 code and never written back into the config.

@@ -27,7 +27,8 @@ streams (``reward.normalize=false`` gives the raw reward).
 Usage::
 
     python -m recipes.mappo env=jinan_1 reward=c2t reward.scorer=scorer.pt
-    python -m recipes.mappo -m experiment.seed=0,1,2,3,4 algo=ippo
+    python -m recipes.mappo -m experiment.seed=0,1,2,3,4 algo=ippo   # in parallel (joblib)
+    python -m recipes.mappo algo.collector=ray ray.num_workers=4      # Ray workers collect
 
 Outputs in the run directory: ``metrics.csv`` (or TensorBoard events), ``eval.json``,
 ``checkpoint.pt`` (resume with ``experiment.resume=true experiment.out_dir=<that dir>``).
