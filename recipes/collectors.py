@@ -210,6 +210,9 @@ def _start_ray(ray_cfg: DictConfig, workers: int) -> bool:
     if ray_cfg.address:
         ray.init(address=str(ray_cfg.address), runtime_env=runtime_env, log_to_driver=False)
     else:
+        # Ray runs its workers at niceness 15 by default; here they are the run's own
+        # collectors, which the learner waits for: give them the learner's priority
+        os.environ.setdefault("RAY_worker_niceness", "0")
         ray.init(
             num_cpus=int(ray_cfg.num_cpus if ray_cfg.num_cpus is not None else workers),
             include_dashboard=False,
