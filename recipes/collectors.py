@@ -259,7 +259,11 @@ class RayCollection:
             actor.remote(plain, seed + k * copies, per_worker, self.total_frames, state)
             for k in range(workers)
         ]
-        self._broadcast()
+        try:
+            self._broadcast()  # also waits for the workers to start (and raises their errors)
+        except BaseException:
+            self.shutdown()
+            raise
 
     def _broadcast(self) -> None:
         weights = _policy_state(self.policy)
@@ -315,6 +319,8 @@ class RayCollection:
         ray = self._ray
         try:
             ray.get([w.shutdown.remote() for w in self.workers])
+        except ray.exceptions.RayError:
+            pass  # a worker that failed to start or died has nothing left to stop
         finally:
             for w in self.workers:
                 ray.kill(w)
