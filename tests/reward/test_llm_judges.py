@@ -443,6 +443,10 @@ def test_two_shards_against_the_server_merge_to_the_unsharded_run(
         assert tp["calls"] == tp["questions_asked"] == part.stats.questions
         assert tp["usage_reported"] == tp["calls"]  # llama.cpp's server sends usage
         assert tp["prompt_tokens"] > 100 * tp["calls"] and tp["completion_tokens"] == tp["calls"]
+        print(
+            f"shard {tp['shard']}: {tp['calls']} calls, {tp['prompt_tokens']} / "
+            f"{tp['completion_tokens']} tokens in / out, {tp['labels_per_s']:.2f} labels/s"
+        )
     with LabelStore(tmp_path / "merged.sqlite") as store:
         assert [r["shard"] for r in store.runs()] == ["0/2", "1/2"]
 
