@@ -12,7 +12,8 @@ $(STAMP): pyproject.toml
 	$(PY) -m pip install --quiet --upgrade pip
 	# torch is pinned in the same install so pip takes the CPU build instead of a multi-GB CUDA one.
 	# Extras llm (llama.cpp judges), sumo (sumo-rl adapter) and cluster (SLURM launcher, Ray)
-	# are installed too, so that their integration tests really run; llama-cpp-python compiles from source (portable build).
+	# are installed too, so that their integration tests really run; llama-cpp-python compiles
+	# from source (portable build).
 	CMAKE_ARGS="-DGGML_NATIVE=OFF" $(PY) -m pip install --quiet -e ".[dev,llm,sumo,cluster]" "torch==2.13.0"
 	touch $(STAMP)
 
