@@ -250,7 +250,8 @@ def build_parser() -> argparse.ArgumentParser:
         "scenarios",
         help="list the built-in and dataset scenarios",
         description="List every scenario name with a description and whether it can be loaded "
-        "here (datasets need their files under C2T_DATA_DIR).",
+        "here (datasets need their files under C2T_DATA_DIR). Each dataset has the stress "
+        "variants <dataset>_surge and <dataset>_24h, as each built-in grid has.",
     )
     scen.set_defaults(handler=cmd_scenarios)
 
@@ -564,7 +565,13 @@ def cmd_scenarios(args: argparse.Namespace) -> int:
     from rich.table import Table
 
     from c2t_env.errors import DatasetNotFoundError
-    from c2t_env.scenarios import BUILTIN_SCENARIOS, DATASETS, dataset_files, list_scenarios
+    from c2t_env.scenarios import (
+        BUILTIN_SCENARIOS,
+        DATASET_VARIANTS,
+        DATASETS,
+        dataset_files,
+        list_scenarios,
+    )
 
     table = Table(title="C2T scenarios")
     table.add_column("name", no_wrap=True, style="cyan")
@@ -573,9 +580,9 @@ def cmd_scenarios(args: argparse.Namespace) -> int:
     for name, description in list_scenarios().items():
         if name in BUILTIN_SCENARIOS:
             available = True
-        elif name in DATASETS:
-            try:
-                dataset_files(name)
+        elif name in DATASETS or name in DATASET_VARIANTS:
+            try:  # a variant (jinan_1_surge) needs its dataset's files
+                dataset_files(name if name in DATASETS else name.rsplit("_", 1)[0])
                 available = True
             except DatasetNotFoundError:
                 available = False

@@ -6,7 +6,8 @@ grids with Poisson demand, and ``get_scenario``, the one resolver from a name or
 * ``loader``: read and validate CityFlow JSON (``load_scenario``, ``parse_roadnet``, ...).
 * ``datasets``: the real-city datasets under ``C2T_DATA_DIR`` (``load_dataset``).
 * ``synthetic``: generators that write CityFlow JSON (``grid_roadnet``, ``poisson_demand``).
-* ``registry``: the built-in named scenarios and ``get_scenario``.
+* ``transforms``: stress variants of any scenario's demand (``surge``, ``day_profile``).
+* ``registry``: the built-in named scenarios, the datasets' variants, and ``get_scenario``.
 """
 
 from c2t_env.scenarios.datasets import (
@@ -46,6 +47,7 @@ from c2t_env.scenarios.network import (
 )
 from c2t_env.scenarios.registry import (
     BUILTIN_SCENARIOS,
+    DATASET_VARIANTS,
     builtin_demand,
     builtin_roadnet,
     get_scenario,
@@ -66,10 +68,12 @@ from c2t_env.scenarios.synthetic import (
     surge_profile,
     write_cityflow,
 )
+from c2t_env.scenarios.transforms import day_profile, demand_period, surge
 
 __all__ = [
     "BUILTIN_SCENARIOS",
     "DATASETS",
+    "DATASET_VARIANTS",
     "DATA_DIR_ENV",
     "DEFAULT_TURN_PROBS",
     "DEFAULT_VEHICLE",
@@ -99,6 +103,8 @@ __all__ = [
     "constant_profile",
     "data_dir",
     "dataset_files",
+    "day_profile",
+    "demand_period",
     "diurnal_profile",
     "entry_roads",
     "get_scenario",
@@ -112,6 +118,7 @@ __all__ = [
     "parse_flows",
     "parse_roadnet",
     "poisson_demand",
+    "surge",
     "surge_profile",
     "write_cityflow",
     "write_scenario",

@@ -19,6 +19,13 @@ The demand is spread evenly over the entry roads (``2 · (rows + cols)`` of them
 has two variants: ``<name>_surge`` (1 h, ×4 for 5 minutes from 1200 s) and ``<name>_24h`` (24 h
 of the diurnal profile, whose peak rate is the base scenario's rate). Demand is drawn with seed 0,
 so a name always means the same vehicles; ``get_scenario(name, seed=k)`` draws another sample.
+
+Each real dataset has the same two variants, made from its recorded vehicles by the transforms of
+:mod:`c2t_env.scenarios.transforms`: ``<dataset>_surge`` (``transforms.surge``: each vehicle
+departing in 1200-1500 s gets 3 copies spread over that window) and ``<dataset>_24h``
+(``transforms.day_profile``: the recorded hour tiled 24 times, each tile thinned by the diurnal
+profile, the hour taken as the 08:00 peak). They use seed 0; ``get_scenario(name, seed=k)`` uses
+seed ``k`` for the copies' departures and the thinning.
 """
 
 from __future__ import annotations
@@ -33,13 +40,14 @@ from typing import Any
 import numpy as np
 
 from c2t_env.errors import ConfigError, DatasetNotFoundError
-from c2t_env.scenarios import datasets, synthetic
+from c2t_env.scenarios import datasets, synthetic, transforms
 from c2t_env.scenarios.jsonnum import as_cityflow_reads
 from c2t_env.scenarios.loader import load_scenario, parse_flows, parse_roadnet
 from c2t_env.scenarios.network import Network, Scenario
 
 __all__ = [
     "BUILTIN_SCENARIOS",
+    "DATASET_VARIANTS",
     "builtin_demand",
     "builtin_roadnet",
     "get_scenario",
@@ -94,7 +102,7 @@ _GRIDS: dict[str, _Grid] = {
     ),
 }
 
-_SURGE = {"start": 1200.0, "length": 300.0, "factor": 4.0}
+_SURGE = dict(transforms.SURGE_DEFAULTS)  # one surge for the grids and the datasets
 
 # Variant suffix -> (duration in s, profile name, profile kwargs, description).
 _VARIANTS: dict[str, tuple[float, str, dict[str, float], str]] = {
@@ -107,6 +115,24 @@ _VARIANTS: dict[str, tuple[float, str, dict[str, float], str]] = {
 BUILTIN_SCENARIOS: tuple[str, ...] = tuple(base + suffix for base in _GRIDS for suffix in _VARIANTS)
 
 _SEED = 0  # the built-ins' demand seed
+
+# Variant suffix of a real dataset -> (its transform, one line on what it does).
+_DATASET_VARIANTS: dict[str, tuple[Any, str]] = {
+    "_surge": (
+        lambda scenario, seed, name: transforms.surge(scenario, seed=seed, name=name),
+        transforms.describe_surge(**{k: _SURGE[k] for k in ("start", "length", "factor")})
+        + " (each vehicle departing then gets 3 copies spread over the window)",
+    ),
+    "_24h": (
+        lambda scenario, seed, name: transforms.day_profile(scenario, seed=seed, name=name),
+        transforms.describe_day(transforms.DAY_DEFAULTS["hours"], "diurnal"),
+    ),
+}
+
+#: Names of the real datasets' stress variants: ``<dataset>_surge`` and ``<dataset>_24h``.
+DATASET_VARIANTS: tuple[str, ...] = tuple(
+    name + suffix for name in datasets.DATASETS for suffix in _DATASET_VARIANTS
+)
 
 # Built-ins that stand in for datasets whose files are unavailable.
 _STAND_INS = {"newyork_28x7": "grid_28x7"}
@@ -126,8 +152,27 @@ def _dataset_names() -> tuple[str, ...]:
     return (*datasets.DATASETS, *datasets.UNAVAILABLE_DATASETS)
 
 
+def _variant_parts(name: str) -> tuple[str, str]:
+    """(dataset name, variant suffix) of a name in ``DATASET_VARIANTS``."""
+    for suffix in _DATASET_VARIANTS:
+        if name.endswith(suffix) and name[: -len(suffix)] in datasets.DATASETS:
+            return name[: -len(suffix)], suffix
+    raise ConfigError(f"scenario: {name!r} is not a dataset variant")  # pragma: no cover
+
+
+def _build_variant(name: str, seed: int) -> Scenario:
+    dataset, suffix = _variant_parts(name)
+    transform, _ = _DATASET_VARIANTS[suffix]
+    return transform(datasets.load_dataset(dataset), seed, name)
+
+
+def _describe_variant(name: str) -> str:
+    dataset, suffix = _variant_parts(name)
+    return f"{dataset}, {_DATASET_VARIANTS[suffix][1]}"
+
+
 def _unknown(spec: object) -> ConfigError:
-    names = ", ".join((*BUILTIN_SCENARIOS, *_dataset_names()))
+    names = ", ".join((*BUILTIN_SCENARIOS, *_dataset_names(), *DATASET_VARIANTS))
     return ConfigError(f"scenario: unknown name {spec!r}; expected one of: {names}")
 
 
@@ -264,16 +309,19 @@ def get_scenario(
 
     Args:
         spec: A built-in name (``BUILTIN_SCENARIOS``), a dataset name (``datasets.DATASETS``,
-            read from ``C2T_DATA_DIR``), a ``(roadnet_path, flow_path)`` pair, or a ``Scenario``
-            (returned as it is).
-        seed: Draws a built-in's demand with this seed instead of its own (0). Only for built-ins.
+            read from ``C2T_DATA_DIR``), a dataset's stress variant (``DATASET_VARIANTS``:
+            ``<dataset>_surge``, ``<dataset>_24h``), a ``(roadnet_path, flow_path)`` pair, or a
+            ``Scenario`` (returned as it is).
+        seed: Draws a built-in's demand with this seed instead of its own (0); for a dataset
+            variant, the seed of its transform (0 by default). Not for recorded datasets.
 
     Returns:
         The scenario. Built-ins are cached: the same name and seed give the same object.
+        Datasets and their variants are read anew on each call (their files may change).
 
     Raises:
         ConfigError: For an unknown name (the message lists the valid ones), a spec of another
-            type, or a seed given for something that is not a built-in.
+            type, or a seed given for a recorded dataset, files or a ``Scenario``.
         DatasetNotFoundError: For a dataset whose files are not under ``C2T_DATA_DIR``.
         ScenarioError: For files that are missing or invalid.
     """
@@ -290,6 +338,8 @@ def get_scenario(
         )
     if spec in BUILTIN_SCENARIOS:
         return _build(spec, _SEED if seed is None else _check_seed(seed))
+    if spec in DATASET_VARIANTS:
+        return _build_variant(spec, _SEED if seed is None else _check_seed(seed))
     if spec in _dataset_names():
         if seed is not None:
             raise ConfigError(
@@ -311,13 +361,17 @@ def list_scenarios() -> dict[str, str]:
     """All scenario names with a one-line description.
 
     Returns:
-        Built-in names first, then dataset names; each dataset's line says whether its files are
-        available under ``C2T_DATA_DIR``.
+        Built-in names first, then dataset names, each followed by its variants; each dataset's
+        line (and its variants') says whether its files are available under ``C2T_DATA_DIR``.
     """
     names = {name: _describe_builtin(name) for name in BUILTIN_SCENARIOS}
     for name, dataset in datasets.DATASETS.items():
         status = "available" if _dataset_available(name) else "not found under C2T_DATA_DIR"
         names[name] = f"real dataset: {dataset.description} ({status})"
+        for suffix in _DATASET_VARIANTS:
+            names[name + suffix] = (
+                f"real dataset variant: {_describe_variant(name + suffix)} ({status})"
+            )
     for name in datasets.UNAVAILABLE_DATASETS:
         line = "real dataset whose files could not be obtained (not available)"
         if name in _STAND_INS:
