@@ -174,6 +174,7 @@ def test_list_scenarios_names_everything() -> None:
     assert set(listing) == {
         *registry.BUILTIN_SCENARIOS,
         *datasets.DATASETS,
+        *registry.DATASET_VARIANTS,
         *datasets.UNAVAILABLE_DATASETS,
     }
     assert all(isinstance(line, str) and line and "\n" not in line for line in listing.values())
@@ -182,7 +183,7 @@ def test_list_scenarios_names_everything() -> None:
 def test_list_scenarios_says_when_datasets_are_missing(tmp_path, monkeypatch) -> None:
     monkeypatch.setenv("C2T_DATA_DIR", str(tmp_path))
     listing = registry.list_scenarios()
-    for name in datasets.DATASETS:
+    for name in (*datasets.DATASETS, *registry.DATASET_VARIANTS):
         assert "not found" in listing[name]
 
 
