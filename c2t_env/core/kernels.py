@@ -1150,36 +1150,40 @@ def emission_steps(interval, start_time, end_time, dt, n_steps):
         ``(flow int32[n], step int64[n])`` of all emissions, ordered by step then flow.
     """
     n_flows = interval.shape[0]
+    # The clock every flow reads, accumulated by dt as CityFlow does, once for all flows; each
+    # flow's replay starts at its first step with clock >= startTime (before it a flow neither
+    # emits nor ends, endTime being >= startTime), so a day of one-vehicle flows costs a binary
+    # search each instead of a walk over every step up to its departure.
+    clock = np.empty(n_steps, dtype=np.float64)
+    current = 0.0
+    for s in range(n_steps):
+        clock[s] = current
+        current += dt
+    first = np.searchsorted(clock, start_time)
     total = 0
     for f in range(n_flows):
-        current = 0.0
         acc = interval[f]
-        for _ in range(n_steps):
-            if end_time[f] != -1.0 and current > end_time[f]:
+        for s in range(first[f], n_steps):
+            if end_time[f] != -1.0 and clock[s] > end_time[f]:
                 break
-            if current >= start_time[f]:
-                while acc >= interval[f]:
-                    total += 1
-                    acc -= interval[f]
-                acc += dt
-            current += dt
+            while acc >= interval[f]:
+                total += 1
+                acc -= interval[f]
+            acc += dt
     flows = np.empty(total, dtype=np.int32)
     steps = np.empty(total, dtype=np.int64)
     j = 0
     for f in range(n_flows):
-        current = 0.0
         acc = interval[f]
-        for s in range(n_steps):
-            if end_time[f] != -1.0 and current > end_time[f]:
+        for s in range(first[f], n_steps):
+            if end_time[f] != -1.0 and clock[s] > end_time[f]:
                 break
-            if current >= start_time[f]:
-                while acc >= interval[f]:
-                    flows[j] = f
-                    steps[j] = s
-                    j += 1
-                    acc -= interval[f]
-                acc += dt
-            current += dt
+            while acc >= interval[f]:
+                flows[j] = f
+                steps[j] = s
+                j += 1
+                acc -= interval[f]
+            acc += dt
     order = np.argsort(steps * max(n_flows, 1) + flows, kind="mergesort")
     return flows[order], steps[order]
 
