@@ -26,14 +26,16 @@ Copy departures (seeded). A vehicle that departs ``x`` s into a window of length
 ``N`` replicas keeps its own departure; its ``k``-th copy (``k = 1 .. N - 1``) departs at
 ``floor((x + (k + j_k) · L / N) mod L)`` s into the window, ``j_k`` uniform in ``[0, 1)``: the
 copies are spread evenly over the whole window (one in each ``1/N`` of it after the original,
-wrapping around the window's end), never at the original's moment, and depart on whole seconds
-from the window's start, as the datasets' vehicles do. Routes and vehicle parameters are the
-original's.
+wrapping around the window's end; none in the original's own second when the window is at least
+``N`` seconds long), and depart on whole seconds from the window's start, as the datasets'
+vehicles do. Routes and vehicle parameters are the original's.
 
 Flow ids. CityFlow names a vehicle after the index of its flow entry (``flow_<index>_<k>``). The
 output lists the input's entries in their order (each periodic one replaced by its first piece;
-removed vehicles left out), then the further pieces, then the copies by departure time: every new
-vehicle has an index, hence an id, of its own, and the input's vehicles keep their order.
+removed vehicles left out), then the further pieces, then the copies by departure time
+(``day_profile`` does so tile after tile): every new vehicle has an index, hence an id, of its
+own, and the input's vehicles keep their order (``surge``: their very indices, unless some were
+removed).
 """
 
 from __future__ import annotations
