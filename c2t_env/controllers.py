@@ -232,13 +232,25 @@ class EfficientMaxPressureController(MaxPressureController):
 
     def _phase_movements(self, engine: Engine) -> list[list[int]]:
         """Each green phase's road links less those green in all the signal's green phases."""
-        movements = super()._phase_movements(engine)
-        offsets = engine.signal_green_offsets.tolist()
-        own: list[list[int]] = []
-        for lo, hi in itertools.pairwise(offsets):
-            always = set.intersection(*(set(m) for m in movements[lo:hi])) if hi > lo else set()
-            own.extend([rl for rl in m if rl not in always] for m in movements[lo:hi])
-        return own
+        return phase_own_movements(engine)
+
+
+def phase_own_movements(engine: Engine) -> list[list[int]]:
+    """The road links of each green phase less those green in every green phase of its signal
+    (the datasets' right turns), flattened like ``engine.signal_green_phases``: the phase's own
+    movements, as the authors of Efficient-MP, MPLight and the CoLight family count them."""
+    net = engine.network
+    movements = [
+        net.phase_roadlinks[
+            net.phase_roadlink_offsets[p] : net.phase_roadlink_offsets[p + 1]
+        ].tolist()
+        for p in engine.signal_green_phases.tolist()
+    ]
+    own: list[list[int]] = []
+    for lo, hi in itertools.pairwise(engine.signal_green_offsets.tolist()):
+        always = set.intersection(*(set(m) for m in movements[lo:hi])) if hi > lo else set()
+        own.extend([rl for rl in m if rl not in always] for m in movements[lo:hi])
+    return own
 
 
 class AdvancedMaxPressureController(EfficientMaxPressureController):

@@ -19,6 +19,23 @@ returns lies inside (values are scaled and clipped to the declared bounds).
   "which phase relieves the most" one linear layer away, which a small shared policy learns
   far sooner than from the movements alone.
 
+The baselines' states (:mod:`recipes.dqn`), each its paper's; a movement is one of a phase's own
+road links (:func:`~c2t_env.controllers.phase_own_movements`, the right turns green in every
+phase left out of the phase structure but kept as features), and each declares the structure its
+network reads (:class:`MovementObservation`: ``phase_slots``; ``lane_segments``: ``phase_lanes``):
+
+* ``movement_pressure`` (MPLight, Chen et al. 2020): the phase one-hot and changing flag, then
+  per movement its pressure (vehicles per incoming lane minus per outgoing lane, each by jam
+  capacity).
+* ``efficient_pressure`` (Efficient-CoLight, Wu et al. 2021): the phase part, then per movement
+  its efficient pressure (waiting vehicles per incoming lane minus per outgoing lane, by capacity).
+* ``advanced_state`` (Advanced-CoLight, Zhang et al. 2022): the phase part, then per movement
+  its efficient pressure and its running vehicles (at least 0.1 m/s) within
+  :data:`EFFECTIVE_RANGE` of the stop line, per incoming lane (by capacity).
+* ``lane_segments`` (PressLight, Wei et al. 2019; AttendLight): the phase part, then per
+  incoming lane the vehicles in each of :data:`LANE_SEGMENTS` equal segments (stop line first,
+  each by the segment's jam capacity), then vehicles per outgoing lane (by capacity).
+
 Custom observations: subclass :class:`Observation` and register it with
 :func:`register_observation`, or pass the class itself as ``observation=`` to the env.
 """
@@ -30,6 +47,7 @@ from collections.abc import Callable, Sequence
 import numpy as np
 from gymnasium import spaces
 
+from c2t_env.controllers import lane_running_near_stop_line, phase_own_movements
 from c2t_env.engine import Engine
 from c2t_env.errors import ConfigError
 from c2t_env.layout import SignalLayout, segment_sums
@@ -40,6 +58,11 @@ JAM_SPACING = 7.5
 OBS_BOUND = 10.0
 #: Vehicles per unit of the ``phase_pressure`` phase features.
 PHASE_SCALE = 20.0
+#: Segments of an incoming lane in ``lane_segments`` (PressLight's 3, Wei et al. 2019 sec. 4.2).
+LANE_SEGMENTS = 3
+#: Metres before the stop line in which ``advanced_state`` counts running vehicles: the authors'
+#: ``OBS_LENGTH`` (LiangZhang1996/Advanced_XLight and usail-hkust/LLMTSCS ``utils/config.py``).
+EFFECTIVE_RANGE = 167.0
 
 
 class Observation:
@@ -239,6 +262,176 @@ class LaneCounts(Observation):
         return np.clip(out, -OBS_BOUND, OBS_BOUND).astype(np.float32)
 
 
+class MovementObservation(PressureQueue):
+    """The phase part, then ``movement_features`` values per road link of the signal (padded like
+    :class:`PressureQueue`'s movements).
+
+    Attributes:
+        movement_features: Values per movement.
+        phase_slots: ``int64[n_agents, max_phases, most own movements]``: for every green phase,
+            the movement slots of its own movements (:func:`phase_own_movements`), -1 padded.
+    """
+
+    movement_features = 1
+
+    def __init__(self, engine: Engine, layout: SignalLayout) -> None:
+        super().__init__(engine, layout)
+        net = engine.network
+        own = phase_own_movements(engine)
+        offsets = engine.signal_green_offsets
+        first = net.intersection_roadlink_offsets[engine.signal_intersections]
+        width = max((len(m) for m in own), default=1) or 1
+        self.phase_slots = np.full((engine.n_signals, self.max_phases, width), -1, dtype=np.int64)
+        for s in range(engine.n_signals):
+            for k, links in enumerate(own[offsets[s] : offsets[s + 1]]):
+                self.phase_slots[s, k, : len(links)] = np.asarray(links) - first[s]
+        n_out = np.diff(layout.roadlink_out_offsets)
+        self._n_out = np.maximum(n_out, 1)
+
+    @property
+    def dim(self) -> int:
+        return self.max_phases + 1 + self.movement_features * self.max_movements
+
+    def movement_values(self, engines: Sequence[Engine]) -> list[np.ndarray]:
+        """The features, each ``float64[n_copies, n_roadlinks]``."""
+        raise NotImplementedError
+
+    def _waiting_pressure(self, engines: Sequence[Engine]) -> np.ndarray:
+        """Efficient pressure of every road link: waiting vehicles per incoming lane minus per
+        outgoing lane, each by its mean jam capacity."""
+        layout = self.layout
+        stopped = np.stack([e.state.lane_stopped for e in engines]).astype(np.float64)
+        q_in = segment_sums(stopped[:, layout.roadlink_in_lanes], layout.roadlink_in_offsets)
+        q_out = segment_sums(stopped[:, layout.roadlink_out_lanes], layout.roadlink_out_offsets)
+        return q_in / self._n_in / self._in_scale - q_out / self._n_out / self._out_scale
+
+    def batch(self, engines: Sequence[Engine]) -> np.ndarray:
+        feats = np.stack(self.movement_values(engines), axis=-1)
+        per_agent = feats[:, self._movement] * self._mask[..., None]
+        b, n = per_agent.shape[:2]
+        out = np.concatenate([self._phase_part(engines), per_agent.reshape(b, n, -1)], axis=-1)
+        return np.clip(out, -OBS_BOUND, OBS_BOUND).astype(np.float32)
+
+
+class MovementPressure(MovementObservation):
+    """MPLight's state: the phase part and per movement its pressure (per lane, by capacity)."""
+
+    name = "movement_pressure"
+
+    def movement_values(self, engines: Sequence[Engine]) -> list[np.ndarray]:
+        incoming, _, outgoing = self.movement_counts(engines)
+        return [incoming / self._in_scale - outgoing / self._out_scale]
+
+
+class EfficientPressure(MovementObservation):
+    """Efficient-CoLight's state: the phase part and per movement its efficient pressure."""
+
+    name = "efficient_pressure"
+
+    def movement_values(self, engines: Sequence[Engine]) -> list[np.ndarray]:
+        return [self._waiting_pressure(engines)]
+
+
+class AdvancedState(MovementObservation):
+    """Advanced-CoLight's state: the phase part and per movement its efficient pressure and its
+    running vehicles within :data:`EFFECTIVE_RANGE` of the stop line per incoming lane."""
+
+    name = "advanced_state"
+    movement_features = 2
+
+    def movement_values(self, engines: Sequence[Engine]) -> list[np.ndarray]:
+        layout = self.layout
+        running = np.stack([lane_running_near_stop_line(e, EFFECTIVE_RANGE) for e in engines])
+        near = segment_sums(running[:, layout.roadlink_in_lanes], layout.roadlink_in_offsets)
+        return [self._waiting_pressure(engines), near / self._n_in / self._in_scale]
+
+
+class LaneSegments(Observation):
+    """PressLight's state: the phase part, vehicles per segment of every incoming lane, vehicles
+    per outgoing lane.
+
+    Attributes:
+        max_lanes: Incoming lanes per agent (padded).
+        max_out_lanes: Outgoing lanes per agent (padded).
+        phase_lanes: ``int64[n_agents, max_phases, most lanes]``: for every green phase, the
+            incoming-lane slots of its own movements, -1 padded (AttendLight's lanes of a phase).
+    """
+
+    name = "lane_segments"
+    segments = LANE_SEGMENTS
+
+    def __init__(self, engine: Engine, layout: SignalLayout) -> None:
+        super().__init__(engine, layout)
+        net = engine.network
+        offsets = layout.approach_lane_offsets
+        incoming = [
+            layout.approach_lanes[offsets[s * 4] : offsets[(s + 1) * 4]]
+            for s in range(engine.n_signals)
+        ]
+        outgoing = [
+            layout.outgoing_lanes[layout.outgoing_signal == s] for s in range(engine.n_signals)
+        ]
+        self.max_lanes = max((len(g) for g in incoming), default=1) or 1
+        self.max_out_lanes = max((len(g) for g in outgoing), default=1) or 1
+        self._lane, self._mask = _padded_index(incoming, self.max_lanes)
+        self._out, self._out_mask = _padded_index(outgoing, self.max_out_lanes)
+        self._capacity = np.maximum(net.lane_length / JAM_SPACING, 1.0)
+        self._length = net.lane_length.astype(np.float64)
+        own = phase_own_movements(engine)
+        g_off = engine.signal_green_offsets
+        lanes_of = [
+            [
+                sorted(
+                    {
+                        int(np.flatnonzero(incoming[s] == lane)[0])
+                        for rl in links
+                        for lane in layout.roadlink_in_lanes[
+                            layout.roadlink_in_offsets[rl] : layout.roadlink_in_offsets[rl + 1]
+                        ].tolist()
+                        if lane in incoming[s]
+                    }
+                )
+                for links in own[g_off[s] : g_off[s + 1]]
+            ]
+            for s in range(engine.n_signals)
+        ]
+        width = max((len(p) for agent in lanes_of for p in agent), default=1) or 1
+        self.phase_lanes = np.full((engine.n_signals, self.max_phases, width), -1, dtype=np.int64)
+        for s, agent in enumerate(lanes_of):
+            for k, slots in enumerate(agent):
+                self.phase_lanes[s, k, : len(slots)] = slots
+
+    @property
+    def dim(self) -> int:
+        return self.max_phases + 1 + self.segments * self.max_lanes + self.max_out_lanes
+
+    def _segment_counts(self, engine: Engine) -> np.ndarray:
+        """Vehicles per lane and segment (0: at the stop line), ``float64[n_lanes, segments]``."""
+        n_lanes = engine.network.n_lanes
+        vehicles, drivables = engine.running_vehicles()
+        on_lane = drivables < n_lanes
+        vehicles, lanes = vehicles[on_lane], drivables[on_lane]
+        to_end = self._length[lanes] - engine.state.veh_dis[vehicles]
+        seg = np.clip(
+            (to_end / self._length[lanes] * self.segments).astype(np.int64), 0, self.segments - 1
+        )
+        counts = np.bincount(lanes * self.segments + seg, minlength=n_lanes * self.segments)
+        return counts.reshape(n_lanes, self.segments).astype(np.float64)
+
+    def batch(self, engines: Sequence[Engine]) -> np.ndarray:
+        n_lanes = engines[0].network.n_lanes
+        seg_capacity = np.maximum(self._capacity / self.segments, 1.0)[:, None]
+        segs = np.stack([self._segment_counts(e) for e in engines]) / seg_capacity
+        incoming = segs[:, self._lane] * self._mask[..., None]
+        counts = np.stack([e.state.ring_count[:n_lanes] for e in engines]) / self._capacity
+        outgoing = counts[:, self._out] * self._out_mask
+        b, n = incoming.shape[:2]
+        out = np.concatenate(
+            [self._phase_part(engines), incoming.reshape(b, n, -1), outgoing], axis=-1
+        )
+        return np.clip(out, -OBS_BOUND, OBS_BOUND).astype(np.float32)
+
+
 def _segment_mean(values: np.ndarray, offsets: np.ndarray, n: np.ndarray) -> np.ndarray:
     return np.maximum(segment_sums(values, offsets) / np.maximum(n, 1), 1.0)
 
@@ -247,6 +440,10 @@ OBSERVATIONS: dict[str, type[Observation]] = {
     PressureQueue.name: PressureQueue,
     LaneCounts.name: LaneCounts,
     PhasePressure.name: PhasePressure,
+    MovementPressure.name: MovementPressure,
+    EfficientPressure.name: EfficientPressure,
+    AdvancedState.name: AdvancedState,
+    LaneSegments.name: LaneSegments,
 }
 
 

@@ -4,7 +4,10 @@ Groups (each option also has a YAML file under ``conf/<group>/`` that names its 
 
 * ``env``: the scenario and the env's timing, observation and reward (:class:`EnvConfig`);
 * ``reward``: ``ext`` (the env reward only) or ``c2t`` and its ablations (:class:`RewardConfig`);
-* ``algo``: ``mappo`` (centralised critic) or ``ippo`` (decentralised) (:class:`AlgoConfig`);
+* ``algo``: ``mappo`` (centralised critic) or ``ippo`` (decentralised) (:class:`AlgoConfig`,
+  ``python -m recipes.mappo``), or a DQN-family baseline, ``mplight``, ``presslight``,
+  ``colight``, ``efficient_colight``, ``advanced_colight``, ``attendlight``
+  (:class:`DQNAlgoConfig`, ``python -m recipes.dqn``);
 * ``experiment``: seeds, budget, evaluation, checkpoints (:class:`ExperimentConfig`);
 * ``logger``: ``csv`` or ``tensorboard`` (:class:`LoggerConfig`).
 
@@ -16,8 +19,10 @@ from __future__ import annotations
 
 from dataclasses import dataclass, field
 from pathlib import Path
+from typing import Any
 
 from hydra.core.config_store import ConfigStore
+from omegaconf import MISSING
 
 from c2t_env.options import EnvOptions
 
@@ -110,6 +115,51 @@ class AlgoConfig:
     semi_mdp: bool = True
 
 
+#: The ``algo`` options of :mod:`recipes.mappo` (the others are :class:`DQNAlgoConfig`'s).
+PPO_ALGOS: tuple[str, ...] = ("mappo", "ippo")
+
+
+@dataclass
+class DQNAlgoConfig:
+    """A DQN-family baseline (:mod:`recipes.dqn`) with its paper's state, reward and network.
+
+    The defaults are the authors' shared settings (usail-hkust/LLMTSCS and
+    LiangZhang1996/Advanced_XLight ``utils/config.py``, ``DIC_BASE_AGENT_CONF``); each
+    ``conf/algo/<name>.yaml`` sets its own state, reward and network.
+    """
+
+    # mplight, presslight, colight, efficient_colight, advanced_colight or attendlight
+    name: str = "colight"
+    network: str = "colight"  # frap (MPLight), mlp (PressLight), colight, attendlight
+    observation: str | None = None  # the paper's state (env observation name); null: env's
+    env_reward: str | None = None  # the paper's reward (env reward name); null: env.reward
+    reward_scale: float = 0.0125  # factor on the reward (authors: weight 0.25 / NORMAL_FACTOR 20)
+    lr: float = 1e-3  # Adam learning rate (LEARNING_RATE)
+    gamma: float = 0.8  # discount per decision (GAMMA)
+    # env steps collected per iteration, rounded up to whole episodes (1: the authors' round,
+    # one episode per env copy)
+    sample_size: int = 1
+    buffer_size: int = 12000  # env steps kept (MAX_MEMORY_LEN; each holds every agent's step)
+    replay_sample: int = 3000  # env steps drawn from the buffer per iteration (SAMPLE_SIZE)
+    batch_size: int = 20  # minibatch of the fit (BATCH_SIZE)
+    epochs: int = 100  # passes over the sample per iteration, at most (EPOCHS)
+    patience: int = 10  # stop the passes after this many without a better val loss (PATIENCE)
+    validation_split: float = 0.3  # share of the sample held out for that loss (Keras' 0.3)
+    # the target network is the online one of this many iterations ago (UPDATE_Q_BAR_FREQ)
+    target_lag: int = 5
+    double_dqn: bool = False  # double DQN targets (the authors: plain max over the target)
+    loss: str = "l2"  # l2 (the authors' mean squared error) or smooth_l1
+    eps_init: float = 0.8  # epsilon of the first iteration (EPSILON)
+    eps_decay: float = 0.95  # epsilon factor per iteration (EPSILON_DECAY)
+    eps_min: float = 0.2  # smallest epsilon (MIN_EPSILON)
+    hidden_size: int = 20  # width of the MLP / FRAP layers (D_DENSE)
+    depth: int = 2  # hidden layers of the mlp network
+    # colight: neighbours attended to, the agent itself included (TOP_K_ADJACENCY)
+    top_k: int = 5
+    heads: int = 5  # colight: attention heads (CNN_heads)
+    max_grad_norm: float = 0.0  # gradient clipping (0: none, as the authors)
+
+
 @dataclass
 class ExperimentConfig:
     """Seeds, budget, evaluation and checkpoints."""
@@ -137,11 +187,12 @@ class LoggerConfig:
 
 @dataclass
 class Config:
-    """The full config of ``python -m recipes.mappo``."""
+    """The full config of ``python -m recipes.mappo`` and ``python -m recipes.dqn``."""
 
     env: EnvConfig = field(default_factory=recipe_env)
     reward: RewardConfig = field(default_factory=RewardConfig)
-    algo: AlgoConfig = field(default_factory=AlgoConfig)
+    # the schema of the chosen option: AlgoConfig (mappo, ippo) or DQNAlgoConfig (the baselines)
+    algo: Any = MISSING
     experiment: ExperimentConfig = field(default_factory=ExperimentConfig)
     logger: LoggerConfig = field(default_factory=LoggerConfig)
 
@@ -153,6 +204,7 @@ def register_configs() -> None:
     cs.store(group="env", name="base_env", node=recipe_env())
     cs.store(group="reward", name="base_reward", node=RewardConfig)
     cs.store(group="algo", name="base_algo", node=AlgoConfig)
+    cs.store(group="algo", name="base_dqn_algo", node=DQNAlgoConfig)
     cs.store(group="experiment", name="base_experiment", node=ExperimentConfig)
     cs.store(group="logger", name="base_logger", node=LoggerConfig)
 
