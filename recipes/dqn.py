@@ -72,6 +72,7 @@ import json
 import logging
 import math
 import time
+import warnings
 from pathlib import Path
 from typing import Any
 
@@ -93,6 +94,9 @@ from recipes.mappo import (
     load_checkpoint,
     seed_everything,
 )
+
+# DQNLoss warns that no target updater is attached: the target is set by hand each iteration
+warnings.filterwarnings("ignore", message="No target network updater", category=UserWarning)
 
 #: The Q-networks by ``algo.network``.
 NETWORKS = ("mlp", "frap", "colight", "attendlight")

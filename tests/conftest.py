@@ -12,6 +12,9 @@ from pathlib import Path
 
 import pytest
 
+# before torch and numba load OpenMP: idle threads must not spin (see recipes/__init__.py)
+os.environ.setdefault("OMP_WAIT_POLICY", "PASSIVE")
+
 
 def _data_dir() -> Path | None:
     value = os.environ.get("C2T_DATA_DIR")

@@ -1,0 +1,191 @@
+"""The DQN-family baselines (recipes.dqn): they compose, learn, resume and take the C2T reward."""
+
+from __future__ import annotations
+
+import json
+
+import numpy as np
+import pytest
+import torch
+from omegaconf import OmegaConf
+from tiny_config import tiny_cfg
+
+from recipes.config import DQNAlgoConfig, compose_config
+from recipes.dqn import (
+    CoLightQNet,
+    FRAPQNet,
+    make_env,
+    make_network,
+    run_config,
+    signal_neighbours,
+    train,
+)
+from recipes.mappo import GROUP, RecipeError, evaluate_controller
+
+ALGOS = ("mplight", "presslight", "colight", "efficient_colight", "advanced_colight", "attendlight")
+
+#: Two iterations of two 300 s copies, a few updates: enough to exercise every code path.
+SMOKE = ["algo.replay_sample=40", "algo.epochs=2"]
+
+#: A budget in which each baseline beats Random on grid_3x4 (20 min episodes, fixed seed; the
+#: authors' settings but a faster epsilon decay, a target one iteration old and fewer passes).
+LEARN = [
+    "experiment.iterations=4",
+    "experiment.eval_every=0",
+    "experiment.checkpoint_every=0",
+    "env.horizon=1200",
+    "logger.progress=false",
+    "env.num_envs=2",
+    "algo.replay_sample=400",
+    "algo.epochs=30",
+    "algo.patience=0",
+    "algo.eps_decay=0.3",
+    "algo.target_lag=1",
+]
+
+
+@pytest.mark.parametrize("algo", ALGOS)
+def test_every_baseline_composes_with_its_schema(algo):
+    cfg = compose_config([f"algo={algo}"])
+    assert OmegaConf.get_type(cfg.algo) is DQNAlgoConfig
+    assert cfg.algo.name == algo
+    run = run_config(cfg)
+    assert run.env.observation == cfg.algo.observation != cfg.env.observation
+    assert run.env.reward == cfg.algo.env_reward
+    assert cfg.env.observation == "phase_pressure"  # the composed config is left as it was
+
+
+def test_mappo_keeps_its_schema_and_refuses_dqn():
+    from recipes.config import AlgoConfig
+
+    assert OmegaConf.get_type(compose_config([]).algo) is AlgoConfig
+    with pytest.raises(RecipeError, match=r"recipes\.mappo"):
+        run_config(compose_config(["algo=mappo"]))
+    with pytest.raises(Exception, match="top_k"):
+        compose_config(["algo=colight", "algo.top_k=many"])
+
+
+def test_bad_options_fail_clearly(tmp_path):
+    with pytest.raises(RecipeError, match=r"env\.decision=fixed"):
+        run_config(compose_config(["algo=colight", "env.decision=phase_switch"]))
+    with pytest.raises(RecipeError, match=r"algo\.network=frap"):
+        env, _ = make_env(compose_config(["algo=mplight", "algo.observation=lane_counts"]), seed=0)
+        make_network(env, compose_config(["algo=mplight"]).algo)
+    with pytest.raises(RecipeError, match=r"algo\.replay_sample"):
+        train(tiny_cfg("algo=colight", "algo.replay_sample=0"), tmp_path)
+
+
+def test_llmlight_protocol_gives_fixed_30s_decisions():
+    run = run_config(compose_config(["algo=colight", "env.protocol=llmlight", "env.decision=null"]))
+    assert run.env.decision is None  # the protocol's: fixed (checked by run_config)
+    env, _ = make_env(compose_config(["algo=colight", "env.protocol=llmlight"]), seed=0)
+    assert env.base_env.vector.settings.protocol.name == "llmlight"
+
+
+def test_colight_neighbours_are_the_nearest_including_self():
+    env, _ = make_env(compose_config(["algo=colight", "env.num_envs=1"]), seed=0)
+    nbr = signal_neighbours(env, 5)
+    assert nbr.shape == (12, 5)
+    assert np.array_equal(nbr[:, 0], np.arange(12))
+    engine = env.base_env.vector.engines[0]
+    xy = engine.network.intersection_xy[engine.signal_intersections]
+    d = np.linalg.norm(xy[:, None] - xy[None], axis=-1)
+    for i in range(12):
+        others = np.sort(d[i][np.arange(12) != i])
+        np.testing.assert_allclose(np.sort(d[i, nbr[i, 1:]]), others[:4])
+
+
+def test_colight_attends_only_to_its_neighbours():
+    """Moving an intersection outside an agent's top-k leaves the agent's Q-values alone."""
+    torch.manual_seed(0)
+    nbr = np.array([[0, 1], [1, 0], [2, 1]])
+    net = CoLightQNet(nbr, obs_dim=4, n_actions=3, hidden=8, heads=2)
+    obs = torch.rand(1, 3, 4)
+    moved = obs.clone()
+    moved[0, 2] += 1.0
+    q, q_moved = net(obs), net(moved)
+    assert torch.equal(q[0, :2], q_moved[0, :2])
+    assert not torch.equal(q[0, 2], q_moved[0, 2])
+
+
+def test_frap_is_equivariant_to_phase_order():
+    """FRAP scores a phase by its own movements: swapping two phases' movements swaps their Q."""
+    torch.manual_seed(0)
+    slots = np.array([[[0, 1], [2, 3], [4, 5], [6, 7]]])
+    net = FRAPQNet(slots, n_features=1, hidden=8)
+    phase = torch.tensor([1.0, 0, 0, 0, 0])
+    moves = torch.rand(8)
+    q = net(torch.cat([phase, moves])[None, None])
+    swapped = moves.clone()
+    swapped[[0, 1, 2, 3]] = moves[[2, 3, 0, 1]]
+    q_sw = net(torch.cat([torch.tensor([0.0, 1, 0, 0, 0]), swapped])[None, None])
+    torch.testing.assert_close(q_sw[0, 0, [1, 0, 2, 3]], q[0, 0])
+
+
+@pytest.mark.parametrize("algo", ALGOS)
+def test_smoke(tmp_path, algo):
+    result = train(tiny_cfg(f"algo={algo}", *SMOKE), tmp_path)
+    assert result.frames == 2 * 20
+    row = result.history[-1]
+    for key in ("losses/loss", "charts/epsilon", "charts/SPS", "eval/att"):
+        assert key in row
+    assert [r["charts/epsilon"] for r in result.history] == pytest.approx([0.8, 0.76])
+    summary = json.loads((tmp_path / "eval.json").read_text())
+    assert summary["eval"]["att"] > 0
+
+
+@pytest.fixture(scope="module")
+def random_att():
+    cfg = run_config(compose_config(["algo=colight", *LEARN]))
+    return evaluate_controller("random", cfg, [0])["att"]
+
+
+@pytest.mark.parametrize("algo", ALGOS)
+def test_each_baseline_beats_random(tmp_path, algo, random_att):
+    result = train(compose_config([f"algo={algo}", *LEARN]), tmp_path)
+    assert result.eval["att"] < 0.9 * random_att, (result.eval["att"], random_att)
+
+
+def test_resume_continues_like_an_uninterrupted_run(tmp_path):
+    over = ("algo=advanced_colight", *SMOKE, "algo.target_lag=1")
+    train(tiny_cfg(*over), tmp_path / "full")
+    part = tmp_path / "part"
+    train(tiny_cfg(*over, "experiment.iterations=1"), part)
+    train(tiny_cfg(*over, "experiment.resume=true"), part)
+    a = torch.load(tmp_path / "full" / "policy.pt")
+    b = torch.load(part / "policy.pt")
+    assert a.keys() == b.keys()
+    for key in a:
+        assert torch.equal(a[key], b[key]), key
+    ckpt = torch.load(part / "checkpoint.pt", weights_only=False)
+    assert len(ckpt["target_lag"]) == 1 and ckpt["iteration"] == 1
+
+
+@pytest.fixture(scope="module")
+def c2t_scorer(tmp_path_factory):
+    """The scorer the tiny pipeline fits (as tests/recipes/test_pipeline.py)."""
+    from recipes.pipeline import run_pipeline
+
+    out = tmp_path_factory.mktemp("pipeline")
+    run_pipeline(out, budget="tiny", progress=False, log=lambda _: None)
+    return next((out / "cache").glob("scorer-*/scorer.pt"))
+
+
+@pytest.mark.parametrize("algo", ["mplight", "advanced_colight"])
+def test_c2t_reward_with_the_dqn_learners(tmp_path, algo, c2t_scorer):
+    result = train(
+        tiny_cfg(f"algo={algo}", *SMOKE, "reward=c2t", f"reward.scorer={c2t_scorer}"), tmp_path
+    )
+    row = result.history[-1]
+    assert 0 < row["c2t/lambda"] <= 1
+    assert result.eval["att"] > 0
+    ckpt = torch.load(tmp_path / "checkpoint.pt", weights_only=False)
+    assert ckpt["wrapper"] is not None
+
+
+def test_reward_scale_moves_the_updates(tmp_path):
+    a = train(tiny_cfg("algo=presslight", *SMOKE), tmp_path / "a")
+    b = train(tiny_cfg("algo=presslight", *SMOKE, "algo.reward_scale=1.0"), tmp_path / "b")
+    assert a.history[-1]["losses/loss"] != b.history[-1]["losses/loss"]
+    env, _ = make_env(tiny_cfg("algo=presslight"), seed=0)
+    assert env.observation_spec[GROUP, "observation"].shape[-1] == 5 + 3 * 12 + 12
