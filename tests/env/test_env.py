@@ -173,7 +173,18 @@ def test_agents_and_spaces(env):
 
 
 @pytest.mark.parametrize("decision", ["phase_switch", "fixed"])
-@pytest.mark.parametrize("observation", ["pressure_queue", "lane_counts", "phase_pressure"])
+@pytest.mark.parametrize(
+    "observation",
+    [
+        "pressure_queue",
+        "lane_counts",
+        "phase_pressure",
+        "movement_pressure",
+        "efficient_pressure",
+        "advanced_state",
+        "lane_segments",
+    ],
+)
 def test_observations_always_in_space(decision, observation):
     env = c2t_env.parallel_env("grid_3x4", decision=decision, observation=observation, **SHORT)
     for obs, _, infos in _rollout(env, seed=3, n_steps=500):

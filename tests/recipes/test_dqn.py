@@ -8,7 +8,6 @@ import numpy as np
 import pytest
 import torch
 from omegaconf import OmegaConf
-from tiny_config import tiny_cfg
 
 from recipes.config import DQNAlgoConfig, compose_config
 from recipes.dqn import (
@@ -25,7 +24,20 @@ from recipes.mappo import GROUP, RecipeError, evaluate_controller
 ALGOS = ("mplight", "presslight", "colight", "efficient_colight", "advanced_colight", "attendlight")
 
 #: Two iterations of two 300 s copies, a few updates: enough to exercise every code path.
-SMOKE = ["algo.replay_sample=40", "algo.epochs=2"]
+SMOKE = [
+    "experiment=smoke",
+    "env.horizon=300",
+    "logger.progress=false",
+    "env.num_envs=2",
+    "algo.replay_sample=40",
+    "algo.epochs=2",
+]
+
+
+def tiny_cfg(*overrides: str):
+    """:data:`SMOKE` plus ``overrides``, composed."""
+    return compose_config([*SMOKE, *overrides])
+
 
 #: A budget in which each baseline beats Random on grid_3x4 (20 min episodes, fixed seed; the
 #: authors' settings but a faster epsilon decay, a target one iteration old and fewer passes).
@@ -124,7 +136,7 @@ def test_frap_is_equivariant_to_phase_order():
 
 @pytest.mark.parametrize("algo", ALGOS)
 def test_smoke(tmp_path, algo):
-    result = train(tiny_cfg(f"algo={algo}", *SMOKE), tmp_path)
+    result = train(tiny_cfg(f"algo={algo}"), tmp_path)
     assert result.frames == 2 * 20
     row = result.history[-1]
     for key in ("losses/loss", "charts/epsilon", "charts/SPS", "eval/att"):
@@ -147,7 +159,7 @@ def test_each_baseline_beats_random(tmp_path, algo, random_att):
 
 
 def test_resume_continues_like_an_uninterrupted_run(tmp_path):
-    over = ("algo=advanced_colight", *SMOKE, "algo.target_lag=1")
+    over = ("algo=advanced_colight", "algo.target_lag=1")
     train(tiny_cfg(*over), tmp_path / "full")
     part = tmp_path / "part"
     train(tiny_cfg(*over, "experiment.iterations=1"), part)
@@ -173,9 +185,7 @@ def c2t_scorer(tmp_path_factory):
 
 @pytest.mark.parametrize("algo", ["mplight", "advanced_colight"])
 def test_c2t_reward_with_the_dqn_learners(tmp_path, algo, c2t_scorer):
-    result = train(
-        tiny_cfg(f"algo={algo}", *SMOKE, "reward=c2t", f"reward.scorer={c2t_scorer}"), tmp_path
-    )
+    result = train(tiny_cfg(f"algo={algo}", "reward=c2t", f"reward.scorer={c2t_scorer}"), tmp_path)
     row = result.history[-1]
     assert 0 < row["c2t/lambda"] <= 1
     assert result.eval["att"] > 0
@@ -184,8 +194,8 @@ def test_c2t_reward_with_the_dqn_learners(tmp_path, algo, c2t_scorer):
 
 
 def test_reward_scale_moves_the_updates(tmp_path):
-    a = train(tiny_cfg("algo=presslight", *SMOKE), tmp_path / "a")
-    b = train(tiny_cfg("algo=presslight", *SMOKE, "algo.reward_scale=1.0"), tmp_path / "b")
+    a = train(tiny_cfg("algo=presslight"), tmp_path / "a")
+    b = train(tiny_cfg("algo=presslight", "algo.reward_scale=1.0"), tmp_path / "b")
     assert a.history[-1]["losses/loss"] != b.history[-1]["losses/loss"]
     env, _ = make_env(tiny_cfg("algo=presslight"), seed=0)
     assert env.observation_spec[GROUP, "observation"].shape[-1] == 5 + 3 * 12 + 12
