@@ -4,7 +4,8 @@ defaults:
   - base_config          # the structured schema (recipes/config.py): every key is type-checked
   - env: grid_3x4        # scenario + env options (conf/env/*.yaml)
   - reward: ext          # ext | c2t | c2t_no_intrinsic | c2t_no_mask | c2t_no_norm | c2t_const_lambda
-  - algo: mappo          # mappo | ippo
+  - algo: mappo          # mappo | ippo; python -m recipes.dqn: mplight | presslight | colight |
+                         #   efficient_colight | advanced_colight | attendlight
   - experiment: default  # default | smoke | paper
   - logger: csv          # csv | tensorboard
   - _self_
