@@ -707,6 +707,8 @@ def train(cfg: DictConfig, out_dir: str | Path | None = None) -> TrainResult:
     logging.getLogger("torchrl").setLevel(logging.WARNING)
     exp = cfg.experiment
     algo = cfg.algo
+    if algo.name not in ("mappo", "ippo"):  # recipes.config.PPO_ALGOS
+        raise RecipeError(f"algo={algo.name} is a DQN-family baseline: python -m recipes.dqn")
     torch.set_num_threads(int(exp.threads))
     out_dir = Path(out_dir if out_dir is not None else exp.out_dir).resolve()
     out_dir.mkdir(parents=True, exist_ok=True)
