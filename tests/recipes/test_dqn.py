@@ -42,7 +42,6 @@ def tiny_cfg(*overrides: str):
 #: A budget in which each baseline beats Random on grid_3x4 (20 min episodes, fixed seed; the
 #: authors' settings but a faster epsilon decay, a target one iteration old and fewer passes).
 LEARN = [
-    "experiment.iterations=4",
     "experiment.eval_every=0",
     "experiment.checkpoint_every=0",
     "env.horizon=1200",
