@@ -133,7 +133,7 @@ PAPER_MAIN = {  # scenario -> {"ext": (ATT, AQL, AWT), "c2t": (...)}; "Baseline"
     "hangzhou_1": {"ext": (71.40, 16.30, 24.20), "c2t": (65.10, 14.90, 22.00)},
     "hangzhou_2": {"ext": (68.10, 15.40, 23.10), "c2t": (62.40, 13.90, 21.10)},
 }
-PAPER_SCALE = {"Advanced-CoLight": (95.0, 22.6, 38.4), "MAPPO c2t": (87.9, 20.3, 34.5)}
+PAPER_SCALE = {"Advanced-CoLight": (95.0, 22.6, 38.4), "Advanced-CoLight + c2t": (87.9, 20.3, 34.5)}
 PAPER_TRANSFER = {  # ATT, AQL, AWT, steps
     "ext-only": (72.5, 17.2, 25.8, "100k"),
     "C2T zero-shot": (68.9, 16.4, 24.6, "80k"),
@@ -174,17 +174,31 @@ class SuiteBudget:
     surge_seconds: float  # episode length of the surge variant's evaluation (window 1200-1500 s)
     day_seconds: float  # episode length of the 24 h variant's evaluation
     transfer_fraction: float  # share of the target's decisive labels the source scorer is tuned on
+    dqn_iterations: int  # iterations (rounds: an episode per env copy) of the DQN baselines
     extra: tuple[str, ...] = ()  # further overrides of every training (e.g. fewer env copies)
+    dqn_extra: tuple[str, ...] = ()  # further overrides of the DQN baselines' trainings
 
 
 BUDGETS = {
     # the paper's protocol at the budget of the Jinan 1 table (153,600 frames per run), 5 seeds
     "paper": SuiteBudget(
-        3600.0, 40, 3840, 5, (0,), (0, 1, 2, 3, 4), "table", 3600.0, 86400.0, 0.01
+        3600.0, 40, 3840, 5, (0,), (0, 1, 2, 3, 4), "table", 3600.0, 86400.0, 0.01, 100
     ),
     # plumbing only: every suite in minutes on two cores
     "quick": SuiteBudget(
-        300.0, 2, 40, 1, (0,), (0,), "tiny", 1500.0, 1800.0, 0.1, ("env.num_envs=2",)
+        300.0,
+        2,
+        40,
+        1,
+        (0,),
+        (0,),
+        "tiny",
+        1500.0,
+        1800.0,
+        0.1,
+        2,
+        ("env.num_envs=2",),
+        ("algo.replay_sample=60", "algo.epochs=3"),
     ),
 }
 
@@ -315,19 +329,26 @@ class Runner:
         self.runs.append(RunLog("scorer", label, sum(stages.timings.values()), False))
         return stages
 
-    def _train_overrides(self, scenario: str, seed: int, reward: list[str]) -> list[str]:
+    def _train_overrides(
+        self, scenario: str, seed: int, reward: list[str], recipe: str = "mappo"
+    ) -> list[str]:
         b = self.budget
+        if recipe == "dqn":  # the authors' rounds: an episode per copy, their own sample sizes
+            iterations, per_recipe = b.dqn_iterations, list(b.dqn_extra)
+        else:
+            iterations, per_recipe = b.iterations, [f"algo.sample_size={b.sample_size}"]
+        every = b.eval_every if recipe != "dqn" else max(1, iterations // 8)
         return [
             f"env.scenario={scenario}",
             f"env.horizon={b.seconds}",
             f"experiment.seed={seed}",
-            f"experiment.iterations={b.iterations}",
-            f"experiment.eval_every={b.eval_every}",
+            f"experiment.iterations={iterations}",
+            f"experiment.eval_every={every}",
             f"experiment.eval_seeds=[{','.join(str(s) for s in b.eval_seeds)}]",
-            f"experiment.checkpoint_every={max(1, b.iterations // 4)}",
-            f"algo.sample_size={b.sample_size}",
+            f"experiment.checkpoint_every={max(1, iterations // 4)}",
             f"logger.progress={str(self.progress).lower()}",
             *b.extra,
+            *per_recipe,
             *reward,
         ]
 
@@ -336,7 +357,7 @@ class Runner:
         (``reward=...``, ``reward.scorer=...``); its final evaluation and learning curve."""
         from recipes.config import compose_config
 
-        overrides = self._train_overrides(scenario, seed, reward)
+        overrides = self._train_overrides(scenario, seed, reward, recipe)
         key = _digest("train", recipe, overrides, self.code_all)
 
         def compute(folder: Path) -> dict:
@@ -479,7 +500,7 @@ def suite_main(r: Runner, seeds: tuple[int, ...]) -> SuiteResult:
         if _dqn_available(r):
             for label, algo in RL_BASELINES.items():
                 methods[label] = [
-                    r.train(scenario, s, ["reward=ext", f"algo={algo}"], recipe="dqn")["eval"]
+                    r.train(scenario, s, [f"algo={algo}", "reward=ext"], recipe="dqn")["eval"]
                     for s in seeds
                 ]
         methods["MAPPO ext"] = [r.train(scenario, s, ["reward=ext"])["eval"] for s in seeds]
@@ -514,11 +535,15 @@ def suite_scale(r: Runner, seeds: tuple[int, ...]) -> SuiteResult:
     for scenario in r.scenarios.scale:
         scorer = r.scorer(scenario)
         methods: dict[str, list[dict]] = {"MaxPressure": [r.controller("maxpressure", scenario)]}
-        if _dqn_available(r):
-            methods["Advanced-CoLight"] = [
-                r.train(scenario, s, ["reward=ext", "algo=advanced_colight"], recipe="dqn")["eval"]
-                for s in seeds
-            ]
+        if _dqn_available(r):  # the paper's New York rows: Advanced-CoLight, and C2T on top
+            for label, reward in (
+                ("Advanced-CoLight", ["reward=ext"]),
+                ("Advanced-CoLight + c2t", _c2t(scorer)),
+            ):
+                methods[label] = [
+                    r.train(scenario, s, ["algo=advanced_colight", *reward], recipe="dqn")["eval"]
+                    for s in seeds
+                ]
         methods["MAPPO ext"] = [r.train(scenario, s, ["reward=ext"])["eval"] for s in seeds]
         methods["MAPPO c2t"] = [r.train(scenario, s, _c2t(scorer))["eval"] for s in seeds]
         for reward, runs in zero.items():

@@ -46,8 +46,12 @@ def test_every_suite_writes_its_tables_and_figures(quick):
     assert _header(main)[:3] == ["scenario", "method", "ATT (s)"]
     assert "stops/veh" in _header(main) and "speed var" in _header(main)
     methods = _column(main, 1)
-    assert methods[:4] == list(paper_suite.CONTROLLERS)
-    assert methods[-2:] == ["MAPPO ext", "MAPPO c2t"]
+    assert methods == [
+        *paper_suite.CONTROLLERS,
+        *paper_suite.RL_BASELINES,
+        "MAPPO ext",
+        "MAPPO c2t",
+    ]
     for row in main[2:]:  # every metric is a number (a quick run still measures everything)
         cells = [c.strip() for c in row.strip("|").split("|")][2:-1]
         assert all(c != "n/a" for c in cells), row
@@ -65,12 +69,18 @@ def test_every_suite_writes_its_tables_and_figures(quick):
     assert sorted(set(_column(stress, 0))) == ["grid_3x4_24h (1800 s)", "grid_3x4_surge (1500 s)"]
     assert _column(stress, 1)[:4] == ["FixedTime", "MaxPressure", "MAPPO ext", "MAPPO c2t"]
     scale = results["scale"].tables[0]
-    assert _column(scale, 0) == ["grid_4x4"] * 5
-    assert [m.split(" (")[0] for m in _column(scale, 1)][:3] == [
+    assert set(_column(scale, 0)) == {"grid_4x4"}
+    assert [m.split(" (")[0] for m in _column(scale, 1)] == [
         "MaxPressure",
+        "Advanced-CoLight",
+        "Advanced-CoLight + c2t",
         "MAPPO ext",
         "MAPPO c2t",
+        "MAPPO ext, zero-shot from grid_3x4",
+        "MAPPO c2t, zero-shot from grid_3x4",
     ]
+    zero_shot = [row for row in scale[2:] if "zero-shot" in row]
+    assert all("n/a" not in row for row in zero_shot)  # the shared actor runs on 16 agents
     curves = results["curves"].tables[0]
     assert _column(curves, 1) == ["ext", "c2t"]
     assert all(int(n) >= 2 for n in _column(curves, 2))
