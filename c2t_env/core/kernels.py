@@ -30,10 +30,7 @@ slower on this kernel. Per-vehicle helpers are inlined and take scalars or plain
 
 from __future__ import annotations
 
-import os
-
 import numpy as np
-from numba import config as numba_config
 from numba import njit, prange
 
 from c2t_env.core.lanechange import plan_lane_changes, settle_lane_changes
@@ -99,15 +96,6 @@ FLAG_HARSH = 2  # veh_flags bit: the vehicle braked harshly in the previous step
 MAX_PATH_LOOKAHEAD = 64  # drivables a leader search may cross (the distance limit ends it first)
 
 _jit = njit(cache=True, error_model="numpy", nogil=True)
-
-# simulate_batch's prange hands each core whole copies (a millisecond of work or more), so the
-# threading layer's scheduling does not matter, but its idle behaviour does: the OpenMP layer's
-# workers spin after each call, burning a core while the Python side (policy, records) runs.
-# Measured on jinan_1, 8 copies, 3840 frames per batch on 2 shared cores: 19-24 s of CPU per
-# batch with omp against 15 s with workqueue, for the same or better wall time. numba picks the
-# layer at its first parallel call; NUMBA_THREADING_LAYER, when set, wins.
-if "NUMBA_THREADING_LAYER" not in os.environ:
-    numba_config.THREADING_LAYER = "workqueue"
 
 
 # ----------------------------------------------------------------------------- signals
