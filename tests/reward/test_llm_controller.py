@@ -326,7 +326,10 @@ def test_a_broken_plugin_is_a_clear_error(tmp_path: Path, monkeypatch) -> None:
 
 
 def test_installed_metadata_declares_the_llm_controller() -> None:
-    dist = metadata.distribution("c2t")
+    # the installed dist-info (a c2t.egg-info left in the source tree by a build has no
+    # direct_url.json and comes first on sys.path when the tests run from the repository)
+    installed = [d for d in metadata.distributions(name="c2t") if d.read_text("direct_url.json")]
+    dist = installed[0] if installed else metadata.distribution("c2t")
     url = json.loads(dist.read_text("direct_url.json") or "{}").get("url", "")
     if url != ROOT.as_uri():
         pytest.skip(
