@@ -1,5 +1,16 @@
 """C2T traffic environment: CityFlow-format scenarios, a numba microscopic simulator, metrics
-and classic controllers."""
+and classic controllers.
+
+Importing the package sets ``OMP_WAIT_POLICY=PASSIVE`` unless it is set: the batched kernel's
+``prange`` and torch share the OpenMP runtime, whose idle threads otherwise spin after every
+kernel call and slow torch between env steps by 10-40x on a loaded 2-core machine (a CoLight
+forward pass: 0.25 s vs 0.006 s). It must be set before the runtime loads, i.e. before torch or
+numba's parallel layer; ``recipes`` imports this package first for that reason.
+"""
+
+import os
+
+os.environ.setdefault("OMP_WAIT_POLICY", "PASSIVE")
 
 from c2t_env.errors import C2TError, ConfigError, DatasetNotFoundError, ScenarioError
 

@@ -1,12 +1,7 @@
 """The training recipes (TorchRL, Hydra).
 
-Importing the package sets ``OMP_WAIT_POLICY=PASSIVE`` unless it is set: numba's parallel kernels
-and torch share the OpenMP runtime, whose idle threads otherwise spin after every kernel call and
-slow torch's updates between env steps by 10-40x on a loaded 2-core machine (recipes.dqn's
-CoLight network: 0.25 s vs 0.006 s a forward pass). It must be set before the runtime loads,
-i.e. before torch or numba is imported.
+``c2t_env`` is imported first, before any recipe imports torch: it sets the OpenMP wait policy
+(see ``c2t_env/__init__.py``).
 """
 
-import os
-
-os.environ.setdefault("OMP_WAIT_POLICY", "PASSIVE")
+import c2t_env  # noqa: F401

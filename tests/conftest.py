@@ -12,8 +12,7 @@ from pathlib import Path
 
 import pytest
 
-# before torch and numba load OpenMP: idle threads must not spin (see recipes/__init__.py)
-os.environ.setdefault("OMP_WAIT_POLICY", "PASSIVE")
+import c2t_env  # noqa: F401  (first: it sets the OpenMP wait policy before torch loads)
 
 
 def _data_dir() -> Path | None:
