@@ -26,6 +26,7 @@ from dataclasses import dataclass
 from pathlib import Path
 from typing import Any
 
+from c2t_reward.prefer.labels import insert_or_ignore, select_in
 from c2t_reward.records import RewardError
 
 #: Version of the cache's table layout (kept in its ``meta`` table).
@@ -145,34 +146,13 @@ class AnswerCache:
 
     def get_many(self, keys: Sequence[str]) -> dict[str, str]:
         """The stored answers of ``keys`` (keys never answered are absent)."""
-        out: dict[str, str] = {}
-        keys = list(dict.fromkeys(keys))
-        for i in range(0, len(keys), 500):  # below SQLite's host-parameter limit
-            part = keys[i : i + 500]
-            marks = ",".join("?" * len(part))
-            sql = f"SELECT key, answer FROM answers WHERE key IN ({marks})"
-            out.update(self._db.execute(sql, part).fetchall())
-        return out
+        sql = "SELECT key, answer FROM answers WHERE key IN"
+        return dict(select_in(self._db, sql, list(dict.fromkeys(keys))))
 
     def put_many(self, rows: Iterable[AnswerRow]) -> int:
         """Insert answers in one transaction (existing keys are kept); returns rows inserted."""
         values = [tuple(getattr(r, c) for c in _COLUMNS) for r in rows]
-        if not values:
-            return 0
-        marks = ",".join("?" * len(_COLUMNS))
-        cur = self._db.cursor()
-        cur.execute("BEGIN IMMEDIATE")
-        try:
-            before = self._db.total_changes
-            cur.executemany(
-                f"INSERT OR IGNORE INTO answers ({','.join(_COLUMNS)}) VALUES ({marks})", values
-            )
-            inserted = self._db.total_changes - before
-            cur.execute("COMMIT")
-        except BaseException:
-            cur.execute("ROLLBACK")
-            raise
-        return int(inserted)
+        return insert_or_ignore(self._db, "answers", _COLUMNS, values)
 
     def rows(self) -> list[AnswerRow]:
         """Every stored answer, in insertion order."""

@@ -73,7 +73,7 @@ import socket
 import sqlite3
 import time
 from collections import Counter
-from collections.abc import Iterable, Sequence
+from collections.abc import Callable, Iterable, Sequence
 from dataclasses import asdict, dataclass, field
 from pathlib import Path
 from typing import Any
@@ -207,6 +207,46 @@ def shard_of(caption_1: str, caption_2: str, n: int) -> int:
     return int.from_bytes(digest[:8], "big") % int(n)
 
 
+SQL_CHUNK = 500  # keys per ``IN (...)`` query, below SQLite's host-parameter limit
+
+
+def select_in(db: sqlite3.Connection, sql: str, keys: Sequence[str]) -> Iterable[tuple]:
+    """The rows of ``sql`` (a query ending in ``IN``) for ``keys``, asked SQL_CHUNK at a time."""
+    for i in range(0, len(keys), SQL_CHUNK):
+        part = keys[i : i + SQL_CHUNK]
+        yield from db.execute(f"{sql} ({','.join('?' * len(part))})", part)
+
+
+def insert_or_ignore(
+    db: sqlite3.Connection,
+    table: str,
+    columns: Sequence[str],
+    values: list[tuple],
+    after: Callable[[sqlite3.Cursor], None] | None = None,
+) -> int:
+    """Insert ``values`` (tuples over ``columns``) into ``table`` in one transaction, keeping
+    the rows whose key exists; ``after(cursor)`` runs in the same transaction. Returns the rows
+    inserted (the label store and the LLM controller's answer cache write this way)."""
+    if not values:
+        return 0
+    marks = ",".join("?" * len(columns))
+    cur = db.cursor()
+    cur.execute("BEGIN IMMEDIATE")
+    try:
+        before = db.total_changes
+        cur.executemany(
+            f"INSERT OR IGNORE INTO {table} ({','.join(columns)}) VALUES ({marks})", values
+        )
+        inserted = db.total_changes - before
+        if after is not None:
+            after(cur)
+        cur.execute("COMMIT")
+    except BaseException:
+        cur.execute("ROLLBACK")
+        raise
+    return int(inserted)
+
+
 @dataclass(frozen=True)
 class LabelRow:
     """One stored label (see the store's columns)."""
@@ -300,37 +340,19 @@ class LabelStore:
     def get_many(self, keys: Sequence[str]) -> dict[str, Verdict]:
         """The stored verdicts of ``keys`` (keys never asked are absent; undecided -> None)."""
         out: dict[str, Verdict] = {}
-        keys = list(keys)
-        chunk = 500  # below SQLite's host-parameter limit
-        for i in range(0, len(keys), chunk):
-            part = keys[i : i + chunk]
-            marks = ",".join("?" * len(part))
-            for key, verdict in self._db.execute(
-                f"SELECT key, verdict FROM labels WHERE key IN ({marks})", part
-            ):
-                out[key] = int(verdict) if verdict in (1, 2) else None
+        sql = "SELECT key, verdict FROM labels WHERE key IN"
+        for key, verdict in select_in(self._db, sql, list(keys)):
+            out[key] = int(verdict) if verdict in (1, 2) else None
         return out
 
     def put_many(self, rows: Iterable[LabelRow]) -> int:
         """Insert labels in one transaction (existing keys are kept); returns rows inserted."""
         values = [tuple(getattr(r, c) for c in _COLUMNS) for r in rows]
-        if not values:
-            return 0
-        marks = ",".join("?" * len(_COLUMNS))
-        cur = self._db.cursor()
-        cur.execute("BEGIN IMMEDIATE")
-        try:
-            before = self._db.total_changes
-            cur.executemany(
-                f"INSERT OR IGNORE INTO labels ({','.join(_COLUMNS)}) VALUES ({marks})", values
-            )
-            inserted = self._db.total_changes - before
+
+        def release(cur: sqlite3.Cursor) -> None:  # the questions are no longer in flight
             cur.executemany("DELETE FROM in_flight WHERE key = ?", [(v[0],) for v in values])
-            cur.execute("COMMIT")
-        except BaseException:
-            cur.execute("ROLLBACK")
-            raise
-        return int(inserted)
+
+        return insert_or_ignore(self._db, "labels", _COLUMNS, values, release)
 
     def claim(self, keys: Sequence[str], timeout_s: float = CLAIM_TIMEOUT_S) -> list[str]:
         """Claim the questions of ``keys`` that are neither answered nor being asked by another
