@@ -288,13 +288,19 @@ class CoLightQNet(torch.nn.Module):
     def forward(self, obs: torch.Tensor) -> torch.Tensor:
         """``obs[..., n, d]`` -> Q-values ``[..., n, n_actions]``."""
         h = self.embed(obs)  # [..., n, hidden]
-        nbr = h[..., self.neighbours, :]  # [..., n, k, hidden]
         heads = (self.heads, self.hidden)
+        n, k = self.neighbours.shape
+        flat = self.neighbours.reshape(-1)
         q = torch.relu(self.query(h)).unflatten(-1, heads)  # [..., n, H, c]
-        k = torch.relu(self.key(nbr)).unflatten(-1, heads)  # [..., n, k, H, c]
-        v = torch.relu(self.value(nbr)).unflatten(-1, heads)
-        att = torch.softmax(torch.einsum("...nhc,...nkhc->...nhk", q, k), dim=-1)
-        mixed = torch.einsum("...nhk,...nkhc->...nhc", att, v).mean(-2)  # heads averaged
+        # keys and values projected once per agent, then gathered for each agent's neighbours
+        # (the rows of projecting the gathered embeddings, k times fewer); the attention as
+        # products and sums: einsum's batched matmuls of 1 x c by c x k are several times slower
+        keys = torch.index_select(torch.relu(self.key(h)), -2, flat)
+        values = torch.index_select(torch.relu(self.value(h)), -2, flat)
+        keys = keys.unflatten(-2, (n, k)).unflatten(-1, heads)  # [..., n, k, H, c]
+        values = values.unflatten(-2, (n, k)).unflatten(-1, heads)
+        att = torch.softmax((q.unsqueeze(-3) * keys).sum(-1), dim=-2)  # [..., n, k, H]
+        mixed = (att.unsqueeze(-1) * values).sum(-3).mean(-2)  # heads averaged: [..., n, c]
         return self.q(torch.relu(self.out(mixed)))
 
 
@@ -451,9 +457,34 @@ def epsilon(algo: DQNAlgoConfig | DictConfig, iteration: int) -> float:
     return max(float(algo.eps_init) * float(algo.eps_decay) ** iteration, float(algo.eps_min))
 
 
+#: Where :func:`fit` stores ``max_a Q_target(s', a)`` of a sample, computed once per
+#: iteration (the target network does not change during an iteration's passes).
+TARGET_KEY = ("next", GROUP, "target_value")
+
+
+def _frozen_target_td0():
+    """TorchRL's ``TD0Estimator`` that takes the bootstrap value from :data:`TARGET_KEY` when a
+    batch carries it, instead of running the target network on every minibatch."""
+    from torchrl.objectives.value import TD0Estimator
+
+    class FrozenTargetTD0(TD0Estimator):
+        def _next_value(self, tensordict, target_params, kwargs):
+            value = tensordict.get(TARGET_KEY, None)
+            if value is not None:
+                return value
+            return super()._next_value(tensordict, target_params, kwargs)
+
+    return FrozenTargetTD0
+
+
 def make_loss(qnet, env, algo: DQNAlgoConfig | DictConfig):
-    """``DQNLoss`` over the agent group's keys with a delayed target network (one-step TD)."""
-    from torchrl.objectives import DQNLoss, ValueEstimators
+    """``DQNLoss`` over the agent group's keys with a delayed target network (one-step TD).
+
+    Its value estimator is TD(0) that reads a precomputed target value (:data:`TARGET_KEY`,
+    set by :func:`fit`) when the batch has one, as the authors' ``prepare_Xs_Y`` computes the
+    targets once before Keras' ``fit``; without it the target network runs per minibatch.
+    """
+    from torchrl.objectives import DQNLoss
 
     if algo.loss not in ("l2", "smooth_l1"):
         raise RecipeError(f"algo.loss must be 'l2' or 'smooth_l1', got {algo.loss!r}")
@@ -473,8 +504,43 @@ def make_loss(qnet, env, algo: DQNAlgoConfig | DictConfig):
         value=(GROUP, "chosen_action_value"),
         priority=(GROUP, "td_error"),
     )
-    loss.make_value_estimator(ValueEstimators.TD0, gamma=float(algo.gamma))
+    estimator = _frozen_target_td0()(
+        gamma=float(algo.gamma), value_network=loss.value_network, differentiable=True
+    )
+    estimator.set_keys(
+        value=(GROUP, "chosen_action_value"),
+        reward=(GROUP, "reward"),
+        done=(GROUP, "done"),
+        terminated=(GROUP, "terminated"),
+    )
+    loss.make_value_estimator(estimator)
     return loss
+
+
+def _with_targets(loss_module, sample):
+    """``sample`` (keys the loss reads only) with :data:`TARGET_KEY`: the target network's
+    ``max_a Q(s', a)`` in one forward pass. Double DQN's argmax moves with the online network
+    during the passes, so it keeps the per-minibatch path (``sample`` returned as is)."""
+    from torchrl.envs.utils import step_mdp
+
+    keys = [
+        (GROUP, "observation"),
+        (GROUP, "action"),
+        ("next", GROUP, "reward"),
+        ("next", GROUP, "done"),
+        ("next", GROUP, "terminated"),
+    ]
+    if loss_module.double_dqn:
+        return sample
+    with torch.no_grad():
+        step = step_mdp(sample, keep_other=False)
+        with loss_module.target_value_network_params.to_module(
+            loss_module.value_network, preserve_module_state=False
+        ):
+            loss_module.value_network(step)
+        out = sample.select(*keys)
+        out.set(TARGET_KEY, step.get((GROUP, "chosen_action_value")))
+    return out
 
 
 # ----------------------------------------------------------------------------- training
@@ -490,14 +556,23 @@ def _check(algo: DictConfig) -> None:
         raise RecipeError(f"algo.validation_split must be in [0, 1), got {algo.validation_split}")
 
 
-def fit(loss_module, optimizer, buffer, algo: DictConfig) -> dict[str, float]:
+def fit(
+    loss_module, optimizer, buffer, algo: DictConfig, *, precompute_targets: bool = True
+) -> dict[str, float]:
     """One iteration's updates, as the authors' ``train_network``: ``replay_sample``
     transitions drawn without replacement, the last ``validation_split`` of them held out, up to
     ``epochs`` in-order passes of ``batch_size`` minibatches, stopped after ``patience`` passes
-    without a lower held-out loss (0: all passes)."""
+    without a lower held-out loss (0: all passes).
+
+    ``precompute_targets`` computes the sample's TD targets once (the target network is fixed
+    for the iteration; :func:`_with_targets`); ``False`` runs the target network on every
+    minibatch, the slower path kept for comparison (``benchmarks/dqn_fit.py``).
+    """
     n = len(buffer)
     take = min(int(algo.replay_sample), n)
     sample = buffer.storage[torch.randperm(n)[:take]]
+    if precompute_targets:
+        sample = _with_targets(loss_module, sample)
     n_val = int(take * float(algo.validation_split))
     train, val = sample[: take - n_val], sample[take - n_val :]
     batch = min(int(algo.batch_size), max(len(train), 1))
@@ -600,6 +675,7 @@ def train(cfg: DictConfig, out_dir: str | Path | None = None) -> TrainResult:
     t_start = t_iter = time.perf_counter()
     for offset, batch in enumerate(collector):
         it = start_iter + offset
+        mappo.learner_threads(exp)
         frames += batch.numel()
         if wrapper is not None:
             for ret in episode_ext_returns(batch):

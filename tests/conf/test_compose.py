@@ -26,17 +26,41 @@ def test_every_group_has_options():
         assert _options(group), group
 
 
-def test_all_combinations_compose():
-    """The full product of the non-env groups, each with every env option's neighbour in turn.
+def _all_pairs(options: list[list[str]]) -> list[tuple[str, ...]]:
+    """Combinations of one option per group in which every pair of options of two different
+    groups occurs at least once (greedy: the product's member that covers most uncovered
+    pairs, in turn)."""
+    groups = range(len(options))
+    todo = {
+        (g, a, h, b)
+        for g, h in itertools.combinations(groups, 2)
+        for a in options[g]
+        for b in options[h]
+    }
+    product = list(itertools.product(*options))
+    picked = []
+    while todo:
+        best = max(
+            product,
+            key=lambda c: sum(
+                (g, c[g], h, c[h]) in todo for g, h in itertools.combinations(groups, 2)
+            ),
+        )
+        todo -= {(g, best[g], h, best[h]) for g, h in itertools.combinations(groups, 2)}
+        picked.append(best)
+    return picked
 
-    An env option only sets the ``env`` node, so pairing every env option with every other
-    group's options one at a time covers the product's behaviour at a tenth of the time.
+
+def test_all_combinations_compose():
+    """Every pair of options of any two groups composes together (all-pairs covering).
+
+    A group sets its own node, and the checks that span nodes (``validate_config``, the
+    schema's interpolations) read two of them at a time, so every pair, not the whole
+    product (384 combinations of the non-env groups, 85 s), is what can fail.
     """
     register_configs()
-    rest = list(itertools.product(*(_options(g) for g in GROUPS[1:])))
-    envs = _options("env")
-    combos = [(envs[i % len(envs)], *r) for i, r in enumerate(rest)]
-    combos += [(e, "ext", "mappo", "default", "csv") for e in envs]
+    options = [_options(g) for g in GROUPS]
+    combos = _all_pairs(options)
     with initialize_config_dir(config_dir=str(CONF), version_base="1.3"):
         for combo in combos:
             overrides = [f"{g}={o}" for g, o in zip(GROUPS, combo, strict=True)]
@@ -46,7 +70,11 @@ def test_all_combinations_compose():
             plain = OmegaConf.to_container(cfg, resolve=True, throw_on_missing=True)
             assert plain["env"]["scenario"] == combo[0]
             assert plain["algo"]["name"] == combo[2]
-    assert len(combos) == len(rest) + len(envs) >= 6 * 2 * 3 * 2 + 11
+    # every pair covered, by fewer combinations than the product
+    for (g, opts_g), (h, opts_h) in itertools.combinations(enumerate(options), 2):
+        seen = {(c[g], c[h]) for c in combos}
+        assert seen == set(itertools.product(opts_g, opts_h)), (GROUPS[g], GROUPS[h])
+    assert len(combos) < len(list(itertools.product(*options))) / 10
 
 
 def test_defaults_match_paper():

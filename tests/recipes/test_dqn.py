@@ -11,10 +11,14 @@ from omegaconf import OmegaConf
 
 from recipes.config import DQNAlgoConfig, compose_config
 from recipes.dqn import (
+    TARGET_KEY,
     CoLightQNet,
     FRAPQNet,
+    _with_targets,
     make_env,
+    make_loss,
     make_network,
+    make_qnet,
     run_config,
     signal_neighbours,
     train,
@@ -119,6 +123,48 @@ def test_colight_attends_only_to_its_neighbours():
     assert not torch.equal(q[0, 2], q_moved[0, 2])
 
 
+def test_colight_projects_each_neighbour_as_the_gathered_embedding():
+    """Keys and values projected per agent then gathered equal projecting the gathered
+    embeddings (CoLight's ``MultiHeadsAttModel`` order)."""
+    torch.manual_seed(0)
+    nbr = np.array([[0, 1, 2], [1, 0, 2], [2, 1, 0], [3, 2, 1]])
+    net = CoLightQNet(nbr, obs_dim=5, n_actions=4, hidden=8, heads=2)
+    obs = torch.rand(3, 4, 5)
+    h = net.embed(obs)
+    gathered = h[..., torch.as_tensor(nbr), :]
+    q = torch.relu(net.query(h)).unflatten(-1, (2, 8))
+    k = torch.relu(net.key(gathered)).unflatten(-1, (2, 8))
+    v = torch.relu(net.value(gathered)).unflatten(-1, (2, 8))
+    att = torch.softmax(torch.einsum("...nhc,...nkhc->...nhk", q, k), dim=-1)
+    mixed = torch.einsum("...nhk,...nkhc->...nhc", att, v).mean(-2)
+    torch.testing.assert_close(net(obs), net.q(torch.relu(net.out(mixed))))
+
+
+@pytest.mark.parametrize("algo", ["mplight", "advanced_colight"])
+def test_targets_computed_once_give_the_per_minibatch_loss(algo):
+    """fit's one forward pass of the target network over the sample gives each minibatch the
+    loss DQNLoss computes with the target network on that minibatch; double DQN keeps the
+    per-minibatch path."""
+    cfg = tiny_cfg(f"algo={algo}")
+    env, _ = make_env(cfg, seed=0)
+    qnet = make_qnet(env, cfg.algo)
+    loss = make_loss(qnet, env, cfg.algo)
+    with torch.no_grad():  # a target network unlike the online one
+        for x in loss.target_value_network_params.values(True, True):
+            if x.is_floating_point():
+                x.add_(0.05 * torch.randn_like(x))
+        sample = env.rollout(6, qnet).reshape(-1)
+    fast = _with_targets(loss, sample)
+    assert TARGET_KEY in fast.keys(True)
+    for lo in (0, 4, 8):
+        slow_loss = loss(sample[lo : lo + 4])["loss"]
+        fast_loss = loss(fast[lo : lo + 4])["loss"]
+        torch.testing.assert_close(fast_loss, slow_loss)
+        assert float(slow_loss.detach()) > 0
+    double = make_loss(qnet, env, OmegaConf.merge(cfg.algo, {"double_dqn": True}))
+    assert _with_targets(double, sample) is sample
+
+
 def test_frap_is_equivariant_to_phase_order():
     """FRAP scores a phase by its own movements: swapping two phases' movements swaps their Q."""
     torch.manual_seed(0)
@@ -152,9 +198,10 @@ def random_att():
 
 
 #: Iterations of :data:`LEARN` per baseline: the CoLight family, a 2-layer embedding before its
-#: attention, needs 6 here where the others pass after 4 (measured ATT with this seed: MPLight
-#: 293.3, PressLight 288.6, AttendLight 286.7, CoLight 356.2 s; Random 380.9 s).
-ITERATIONS = {"colight": 6, "efficient_colight": 6, "advanced_colight": 6}
+#: attention, learns slower and needs 8-9 here where the others pass after 4 (measured ATT with
+#: this seed: MPLight 293.3, PressLight 288.6, AttendLight 286.7, CoLight 336.1, Efficient-CoLight
+#: 320.7, Advanced-CoLight 309.5 s; Random 380.9 s).
+ITERATIONS = {"colight": 9, "efficient_colight": 8, "advanced_colight": 8}
 
 
 @pytest.mark.slow
@@ -164,6 +211,22 @@ def test_each_baseline_beats_random(tmp_path, algo, random_att):
     cfg = compose_config([f"algo={algo}", *LEARN, f"experiment.iterations={iterations}"])
     result = train(cfg, tmp_path)
     assert result.eval["att"] < 0.95 * random_att, (result.eval["att"], random_att)
+
+
+def test_updates_run_on_experiment_threads(tmp_path, monkeypatch):
+    """The env's numba kernel leaves OpenMP (shared with torch) at its own thread count; every
+    fit still runs on ``experiment.threads``."""
+    import recipes.dqn as dqn
+
+    seen, real_fit = [], dqn.fit
+
+    def fit(*args, **kwargs):
+        seen.append(torch.get_num_threads())
+        return real_fit(*args, **kwargs)
+
+    monkeypatch.setattr(dqn, "fit", fit)
+    train(tiny_cfg("algo=mplight", "experiment.threads=1"), tmp_path)
+    assert seen == [1, 1]
 
 
 def test_resume_continues_like_an_uninterrupted_run(tmp_path):

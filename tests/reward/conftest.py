@@ -33,9 +33,11 @@ class LlamaServer:
 SERVER_MODEL = "gemma3-270m"
 SERVER_N_CTX = 512
 SERVER_READY_S = 90.0
-# The server and an in-process model share the cores: one half each (llama.cpp's threads
-# spin-wait, so oversubscribing the cores is much slower).
+# An in-process model takes half the cores (llama.cpp's threads spin-wait, so oversubscribing
+# the cores is much slower). The server takes them all: it computes only while a test waits for
+# its answers, and is idle while an in-process model runs.
 THREADS = max((os.cpu_count() or 2) // 2, 1)
+SERVER_THREADS = os.cpu_count() or 1
 
 
 def _free_port() -> int:
@@ -63,8 +65,8 @@ def llama_server(
         sys.executable, "-m", "llama_cpp.server",
         "--model", str(model_path), "--model_alias", SERVER_MODEL, "--chat_format", "gemma",
         "--host", "127.0.0.1", "--port", str(port),
-        "--n_ctx", str(SERVER_N_CTX), "--n_threads", str(THREADS),
-        "--n_threads_batch", str(THREADS),
+        "--n_ctx", str(SERVER_N_CTX), "--n_threads", str(SERVER_THREADS),
+        "--n_threads_batch", str(SERVER_THREADS),
     ]  # fmt: skip
     with log_path.open("wb") as log:
         process = subprocess.Popen(command, stdout=log, stderr=subprocess.STDOUT)

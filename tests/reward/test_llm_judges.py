@@ -349,7 +349,7 @@ def test_two_shards_against_the_server_merge_to_the_unsharded_run(
 ) -> None:
     """Two labellers (``shard`` 0/2 and 1/2) against the llama.cpp server, each into its own
     store, merged: the same keys and verdicts as one unsharded run, and the server's usage
-    counted (one order per pair: 10 questions in all, the server being slow on busy cores)."""
+    counted (one order per pair: 6 questions in all, the server being slow on busy cores)."""
     from c2t_reward.observe.buffer import ObservationBuffer
     from c2t_reward.prefer.labels import LabelStore, label_pairs, merge_stores
     from c2t_reward.prefer.pairs import PairConfig, sample_pairs
@@ -357,7 +357,7 @@ def test_two_shards_against_the_server_merge_to_the_unsharded_run(
     from c2t_reward.records import random_records
 
     buffer = ObservationBuffer.from_records(random_records(24, seed=5), 0, {"scenario": "synth"})
-    pairs = sample_pairs(buffer, 5, PairConfig(), seed=0)
+    pairs = sample_pairs(buffer, 3, PairConfig(), seed=0)
     (tmp_path / "test.txt").write_text(PROMPT)
     prompt = load_prompt(tmp_path / "test.txt")
 
@@ -382,6 +382,7 @@ def test_two_shards_against_the_server_merge_to_the_unsharded_run(
         for k in range(2)
     ]
     assert sum(len(s.pair_a) for s in shards) == len(pairs)
+    assert all(len(s.pair_a) for s in shards)  # each labeller had work
     full = label_pairs(buffer, pairs, judge(), prompt, tmp_path / "full.sqlite", False, False)
     report = merge_stores(
         tmp_path / "merged.sqlite", [tmp_path / "s0.sqlite", tmp_path / "s1.sqlite"]
