@@ -205,7 +205,13 @@ def build_parser() -> argparse.ArgumentParser:
         f"{limits.MAX_SEED} (default: %(default)s)",
     )
     sim.add_argument(
-        "--dt", type=float, default=1.0, help="step length in s, 0.1 to 1 (default: %(default)g)"
+        "--dt",
+        type=float,
+        default=1.0,
+        help="step length in s, 0.1 to 1 (default: %(default)g). The clock is a running sum of "
+        "dt, as CityFlow's: below 1 s (0.5 excepted) it steps over most one-vehicle flows "
+        "(startTime == endTime, the real datasets' and the built-in grids'), as CityFlow "
+        "does; the engine warns when flows emit nothing",
     )
     timing = sim.add_argument_group(
         "signal timing (--timing sets all three; an explicit --green/--yellow/--all-red wins)"

@@ -16,6 +16,7 @@ Example:
 from __future__ import annotations
 
 import copy
+import warnings
 from dataclasses import dataclass
 
 import numpy as np
@@ -478,6 +479,8 @@ class Engine:
             self.dt,
             n_steps + noise,
         )
+        if getattr(self, "_veh_flow", None) is None:  # the first layout
+            _warn_stepped_over(flows, veh_flow, self.dt, n_steps)
         if noise:
             # each vehicle's shift is drawn by its place in the flow schedule, which does not
             # depend on how far ahead it is laid out; the vehicles leaving before n_steps, in
@@ -906,6 +909,31 @@ _VEHICLE_REFERENCES = (
     "lane_front",
     "shadow_free",
 )
+
+
+def _warn_stepped_over(flows, veh_flow: np.ndarray, dt: float, n_steps: int) -> None:
+    """Warn when flows that start within the first ``n_steps`` steps emit nothing: a window
+    (``startTime`` to ``endTime``) that no step's clock falls in. CityFlow's clock is a running
+    sum of ``dt``, which at ``dt`` < 1 s misses whole seconds by a rounding error, so a
+    one-vehicle flow (``startTime == endTime``, as in the real datasets) is stepped over;
+    CityFlow does the same, and the engine reproduces it."""
+    horizon = (n_steps - 1) * dt
+    end = flows.end_time
+    windowed = (end != -1.0) & (flows.start_time <= horizon)
+    if not windowed.any():
+        return
+    emitted = np.bincount(veh_flow, minlength=len(end)) > 0
+    silent = windowed & ~emitted
+    if silent.any():
+        warnings.warn(
+            f"{int(silent.sum())} of {int(windowed.sum())} flows with an endTime that start in "
+            f"the first {horizon:g} s emit no vehicle at dt {dt:g} s: the clock (a running sum "
+            f"of dt, as CityFlow's) never falls in their startTime-endTime window (e.g. "
+            f"startTime == endTime). CityFlow at this interval emits the same vehicles. Use "
+            f"dt 1 s for these flows, or widen their windows to at least dt.",
+            UserWarning,
+            stacklevel=3,
+        )
 
 
 def _block_draws(seed: int, stream: int, start: int, stop: int) -> np.ndarray:

@@ -440,6 +440,19 @@ LLMLIGHT_TABLE2: dict[tuple[str, str], tuple[float, float, float]] = {
     ("jinan_2", "maxpressure"): (273.20, 106.58, 38.25),
     ("hangzhou_1", "maxpressure"): (325.33, 68.99, 49.60),
     ("hangzhou_2", "maxpressure"): (347.74, 215.53, 70.58),
+    # the RL baselines (trained by LLMTSCS, 100 rounds; benchmarks/baselines_llmlight.py)
+    ("jinan_1", "mplight"): (307.82, 215.93, 97.88),
+    ("jinan_2", "mplight"): (304.51, 142.25, 90.91),
+    ("hangzhou_1", "mplight"): (345.60, 84.70, 81.97),
+    ("hangzhou_2", "mplight"): (358.56, 237.17, 100.16),
+    ("jinan_1", "colight"): (279.60, 168.53, 58.87),
+    ("jinan_2", "colight"): (274.77, 108.28, 54.14),
+    ("hangzhou_1", "colight"): (322.85, 66.94, 61.82),
+    ("hangzhou_2", "colight"): (342.90, 212.09, 99.74),
+    ("jinan_1", "advanced_colight"): (274.67, 160.85, 49.30),
+    ("jinan_2", "advanced_colight"): (268.25, 102.12, 41.11),
+    ("hangzhou_1", "advanced_colight"): (304.47, 52.94, 41.75),
+    ("hangzhou_2", "advanced_colight"): (329.16, 186.34, 76.59),
 }
 
 

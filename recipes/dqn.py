@@ -672,6 +672,17 @@ def train(cfg: DictConfig, out_dir: str | Path | None = None) -> TrainResult:
         mappo._set_rng_state(ckpt["rng"])
     eval_seeds = list(exp.eval_seeds)
     final_eval: dict[str, Any] = {}
+    progress = None
+    if cfg.logger.progress:
+        from tqdm import tqdm
+
+        progress = tqdm(
+            total=int(exp.iterations),
+            initial=start_iter,
+            desc=f"{algo.name} rounds",
+            unit="it",
+            disable=None,  # a bar on a terminal only, never in a log file
+        )
     t_start = t_iter = time.perf_counter()
     for offset, batch in enumerate(collector):
         it = start_iter + offset
@@ -699,7 +710,8 @@ def train(cfg: DictConfig, out_dir: str | Path | None = None) -> TrainResult:
         last = it == int(exp.iterations) - 1
         if (exp.eval_every and (it + 1) % int(exp.eval_every) == 0) or last:
             ev = evaluate_policy(qnet, run_cfg, eval_seeds)
-            metrics.update({f"eval/{k}": ev[k] for k in EVAL_KEYS if k in ev})
+            # and LLMLight's travel time, the ATT its Table 2 reports for these baselines
+            metrics.update({f"eval/{k}": ev[k] for k in (*EVAL_KEYS, "llm_att") if k in ev})
             final_eval = ev
         logger.log(metrics, frames)
         if (exp.checkpoint_every and (it + 1) % int(exp.checkpoint_every) == 0) or last:
@@ -719,6 +731,11 @@ def train(cfg: DictConfig, out_dir: str | Path | None = None) -> TrainResult:
                 },
             )
         t_iter = time.perf_counter()
+        if progress is not None:
+            progress.update(1)
+            progress.set_postfix(att=f"{final_eval.get('att', math.nan):.1f}")
+    if progress is not None:
+        progress.close()
     collector.shutdown()
     summary = {
         "eval": final_eval,

@@ -41,3 +41,28 @@ def test_same_traffic_as_cityflow_on_a_builtin_grid(cityflow):
     assert result.lane_count_diff(300.0) == 0
     assert result.lane_count_diff(1200.0) == 0
     assert result.ours.att == pytest.approx(result.cityflow.att, rel=1e-9)
+
+
+def test_sub_second_steps_step_over_the_same_one_vehicle_flows_as_cityflow(cityflow):
+    """At dt 0.1 s the clock (a running sum of dt, in both engines) misses most whole-second
+    ``startTime == endTime`` windows: C2T warns, and emits the same few vehicles as CityFlow."""
+    import warnings
+
+    from c2t_env.engine import Engine, SignalTiming
+    from c2t_env.oracle import CityFlowEngine
+    from c2t_env.scenarios import get_scenario
+
+    scenario = get_scenario("grid_3x4")
+    with warnings.catch_warnings():
+        warnings.simplefilter("error")  # dt 1 s: every window is hit, nothing to warn about
+        whole = Engine(scenario, timing=SignalTiming(30.0, 3.0, 0.0), horizon=600.0)
+    with pytest.warns(UserWarning, match=r"emit no vehicle at dt 0\.1 s"):
+        ours = Engine(scenario, timing=SignalTiming(30.0, 3.0, 0.0), dt=0.1, horizon=600.0)
+    theirs = CityFlowEngine(ours)
+    for engine in (whole, ours, theirs):
+        engine.step(600.0)
+    in_network = len(theirs.cityflow.get_vehicles(include_waiting=True))
+    counts = ours.counts()
+    assert counts["running"] + counts["waiting"] == in_network
+    assert ours.average_travel_time() == pytest.approx(theirs.average_travel_time(), rel=1e-9)
+    assert counts["emitted"] < 0.05 * whole.counts()["emitted"]

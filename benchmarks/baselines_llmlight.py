@@ -1,0 +1,220 @@
+"""Validation of the DQN baselines against LLMLight's Table 2, under LLMLight's protocol.
+
+Trains each ``--algos`` baseline (``recipes.dqn``) on each ``--datasets`` flow with the
+protocol of the published numbers: ``env.protocol=llmlight`` (30 s decisions with a 5 s yellow
+inside, lane changing), one episode per round (LLMTSCS ``run_<model>.py``: one generator),
+``--rounds`` rounds (LLMTSCS: 100) with the authors' hyper-parameters (``conf/algo/``), then
+reports LLMLight's ATT / AQL / AWT (``llm_att``, ``aql``, ``awt``: its metric code, the same
+the rule-based rows of ``benchmarks/cityflow_agreement.py`` reproduce to the digit) beside
+``c2t_env.oracle.LLMLIGHT_TABLE2``, the share off the published ATT, and whether the
+published order among the RL baselines (Advanced-CoLight best, MPLight worst) holds.
+
+Every run checkpoints every 5 rounds under ``--out`` and resumes where it stopped when started
+again (a killed run loses at most 5 rounds); finished runs are read back, not rerun. Each run
+records its wall time per invocation (``walltime.json``; a killed invocation's time is lost).
+Runs of different algos can go in separate processes (``--algos`` split) on separate cores;
+``--table-only`` then collects them.
+
+``--write`` appends the table (with the rounds, seeds, wall times and each run's ATT over
+rounds) to ``benchmarks/RESULTS.md`` and ``benchmarks/results/baselines_llmlight.json``.
+
+Usage::
+
+    python benchmarks/baselines_llmlight.py --datasets jinan_1 --algos mplight advanced_colight
+    python benchmarks/baselines_llmlight.py --datasets jinan_1 --table-only --write
+"""
+
+from __future__ import annotations
+
+import argparse
+import csv
+import json
+import math
+import sys
+import time
+import warnings
+from pathlib import Path
+
+from _common import append_block, run_meta, write_results
+
+ROOT = Path(__file__).resolve().parents[1]
+DATASETS = ("jinan_1", "jinan_2", "jinan_3", "hangzhou_1", "hangzhou_2")
+#: The RL baselines of LLMLight's Table 2, in its order (worst to best published ATT).
+ALGOS = ("mplight", "colight", "advanced_colight")
+METRICS = ("llm_att", "aql", "awt")
+
+
+def run_dir(out: Path, dataset: str, algo: str, seed: int) -> Path:
+    """Where one run keeps its checkpoint, metrics and ``eval.json``."""
+    return out / dataset / algo / f"seed{seed}"
+
+
+def overrides(dataset: str, algo: str, rounds: int, eval_every: int, seed: int) -> list[str]:
+    """The recipe overrides of one run (also what ``python -m recipes.dqn`` takes)."""
+    return [
+        f"algo={algo}",
+        f"env={dataset}",
+        "env.protocol=llmlight",
+        "env.num_envs=1",  # LLMTSCS: one generator, one episode per round
+        f"experiment.iterations={rounds}",
+        f"experiment.eval_every={eval_every}",
+        "experiment.checkpoint_every=5",
+        f"experiment.seed={seed}",
+    ]
+
+
+def train_one(out: Path, dataset: str, algo: str, args) -> None:
+    """Train (or resume, or skip if finished) one run; append its wall time."""
+    from recipes.config import compose_config
+    from recipes.dqn import train
+
+    path = run_dir(out, dataset, algo, args.seed)
+    path.mkdir(parents=True, exist_ok=True)
+    if finished(path, args.rounds):
+        print(f"{dataset} {algo}: done ({args.rounds} rounds), read back", flush=True)
+        return
+    over = overrides(dataset, algo, args.rounds, args.eval_every, args.seed)
+    resume = (path / "checkpoint.pt").exists()
+    cfg = compose_config([*over, f"experiment.resume={str(resume).lower()}"])
+    print(
+        f"{dataset} {algo}: {'resuming' if resume else 'starting'}: python -m recipes.dqn "
+        + " ".join(over),
+        flush=True,
+    )
+    t0 = time.perf_counter()
+    train(cfg, path)
+    wall = (
+        json.loads((path / "walltime.json").read_text())
+        if (path / "walltime.json").exists()
+        else []
+    )
+    wall.append(time.perf_counter() - t0)
+    (path / "walltime.json").write_text(json.dumps(wall))
+
+
+def finished(path: Path, rounds: int) -> bool:
+    """``path`` holds a run's final evaluation after ``rounds`` rounds."""
+    summary = path / "eval.json"
+    if not summary.exists():
+        return False
+    cfg = json.loads(summary.read_text())["config"]
+    return int(cfg["experiment"]["iterations"]) == rounds
+
+
+def collect(out: Path, dataset: str, algo: str, args) -> dict | None:
+    """A finished run's final metrics, wall time, curve of LLMLight's ATT, and the published
+    numbers; ``None`` when the run has not finished."""
+    from c2t_env.oracle import LLMLIGHT_TABLE2
+
+    path = run_dir(out, dataset, algo, args.seed)
+    if not finished(path, args.rounds):
+        return None
+    summary = json.loads((path / "eval.json").read_text())
+    curve = []
+    with open(path / "metrics.csv", newline="") as fh:
+        for row in csv.DictReader(fh):
+            if row.get("eval/llm_att"):
+                curve.append((int(float(row["charts/iteration"])) + 1, float(row["eval/llm_att"])))
+    published = LLMLIGHT_TABLE2.get((dataset, algo))
+    wall = (
+        json.loads((path / "walltime.json").read_text())
+        if (path / "walltime.json").exists()
+        else []
+    )
+    ours = {k: float(summary["eval"][k]) for k in METRICS}
+    return {
+        "dataset": dataset,
+        "algo": algo,
+        "rounds": args.rounds,
+        "seed": args.seed,
+        "frames": summary["frames"],
+        "ours": ours,
+        "published": dict(zip(METRICS, published, strict=True)) if published else None,
+        "att_off": ours["llm_att"] / published[0] - 1.0 if published else math.nan,
+        "best_round_att": min(curve, key=lambda c: c[1]) if curve else None,
+        "curve": curve,
+        "wall_s": sum(wall),
+        "invocations": len(wall),
+        "command": "python -m recipes.dqn "
+        + " ".join(overrides(dataset, algo, args.rounds, args.eval_every, args.seed)),
+    }
+
+
+def order_holds(rows: list[dict], dataset: str) -> str:
+    """Whether this dataset's runs rank Advanced-CoLight best and MPLight worst by ATT."""
+    att = {r["algo"]: r["ours"]["llm_att"] for r in rows if r["dataset"] == dataset}
+    if not {"mplight", "advanced_colight"} <= att.keys() or len(att) < 2:
+        return "-"
+    best, worst = min(att, key=att.get), max(att, key=att.get)
+    ok = best == "advanced_colight" and worst == "mplight"
+    return f"{'yes' if ok else 'no'} (best {best}, worst {worst})"
+
+
+def table(rows: list[dict]) -> list[str]:
+    """The markdown table of the finished runs."""
+
+    def fmt(m: dict | None) -> str:
+        return " / ".join(f"{m[k]:.2f}" for k in METRICS) if m else "-"
+
+    out = [
+        "| flow | baseline | rounds | ours ATT / AQL / AWT (final round) | LLMLight Table 2 | "
+        "ATT vs published | best evaluated round: ATT | wall (min) | published order holds |",
+        "|---|---|---|---|---|---|---|---|---|",
+    ]
+    for r in rows:
+        best = r["best_round_att"]
+        off = "-" if math.isnan(r["att_off"]) else f"{100 * r['att_off']:+.1f} %"
+        out.append(
+            f"| {r['dataset']} | {r['algo']} | {r['rounds']} | {fmt(r['ours'])} | "
+            f"{fmt(r['published'])} | {off} | "
+            f"{f'round {best[0]}: {best[1]:.2f}' if best else '-'} | {r['wall_s'] / 60:.0f} | "
+            f"{order_holds(rows, r['dataset'])} |"
+        )
+    return out
+
+
+def main(argv: list[str] | None = None) -> int:
+    parser = argparse.ArgumentParser(
+        description=__doc__, formatter_class=argparse.RawDescriptionHelpFormatter
+    )
+    parser.add_argument("--datasets", nargs="+", default=["jinan_1"], choices=DATASETS)
+    parser.add_argument("--algos", nargs="+", default=list(ALGOS), help="DQN baselines")
+    parser.add_argument("--rounds", type=int, default=100, help="rounds (LLMTSCS: 100)")
+    parser.add_argument("--eval-every", type=int, default=5, help="evaluate every N rounds")
+    parser.add_argument("--seed", type=int, default=0)
+    parser.add_argument(
+        "--out", type=Path, default=ROOT / "outputs" / "baselines_llmlight", help="run folders"
+    )
+    parser.add_argument("--table-only", action="store_true", help="collect finished runs only")
+    parser.add_argument("--write", action="store_true", help="append to RESULTS.md and JSON")
+    args = parser.parse_args(argv)
+    warnings.filterwarnings("ignore", message="PettingZoo in TorchRL is tested")
+    sys.path.insert(0, str(ROOT))
+
+    if not args.table_only:
+        for dataset in args.datasets:
+            for algo in args.algos:
+                train_one(args.out, dataset, algo, args)
+    rows = [
+        r
+        for dataset in args.datasets
+        for algo in args.algos
+        if (r := collect(args.out, dataset, algo, args)) is not None
+    ]
+    lines = table(rows)
+    print("\n".join(lines))
+    if args.write and rows:
+        meta = run_meta(rounds=args.rounds, seed=args.seed, datasets=args.datasets)
+        path = write_results("baselines_llmlight", meta, rows)
+        append_block(
+            "baselines_llmlight",
+            meta,
+            [lines],
+            note=f"LLMLight protocol, {args.rounds} rounds of one episode, seed {args.seed}",
+        )
+        print(f"wrote {path} and appended to benchmarks/RESULTS.md")
+    return 0
+
+
+if __name__ == "__main__":
+    raise SystemExit(main())
