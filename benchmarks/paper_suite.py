@@ -177,6 +177,7 @@ class SuiteBudget:
     dqn_iterations: int  # iterations (rounds: an episode per env copy) of the DQN baselines
     extra: tuple[str, ...] = ()  # further overrides of every training (e.g. fewer env copies)
     dqn_extra: tuple[str, ...] = ()  # further overrides of the DQN baselines' trainings
+    ppo_extra: tuple[str, ...] = ()  # further overrides of the MAPPO trainings
 
 
 BUDGETS = {
@@ -199,6 +200,7 @@ BUDGETS = {
         2,
         ("env.num_envs=2",),
         ("algo.replay_sample=60", "algo.epochs=3"),
+        ("algo.minibatches=4", "algo.epochs=2"),  # 8 updates per iteration, not 128
     ),
 }
 
@@ -336,7 +338,8 @@ class Runner:
         if recipe == "dqn":  # the authors' rounds: an episode per copy, their own sample sizes
             iterations, per_recipe = b.dqn_iterations, list(b.dqn_extra)
         else:
-            iterations, per_recipe = b.iterations, [f"algo.sample_size={b.sample_size}"]
+            iterations = b.iterations
+            per_recipe = [f"algo.sample_size={b.sample_size}", *b.ppo_extra]
         every = b.eval_every if recipe != "dqn" else max(1, iterations // 8)
         return [
             f"env.scenario={scenario}",
