@@ -16,7 +16,8 @@ Runs of different algos can go in separate processes (``--algos`` split) on sepa
 ``--table-only`` then collects them.
 
 ``--write`` appends the table (with the rounds, seeds, wall times and each run's ATT over
-rounds) to ``benchmarks/RESULTS.md`` and ``benchmarks/results/baselines_llmlight.json``.
+rounds) to ``benchmarks/RESULTS.md`` and ``benchmarks/results/baselines_llmlight.json``, and
+puts the table in the README between its ``baselines-llmlight`` markers.
 
 Usage::
 
@@ -38,6 +39,8 @@ from pathlib import Path
 from _common import append_block, run_meta, write_results
 
 ROOT = Path(__file__).resolve().parents[1]
+README = ROOT / "README.md"
+BEGIN, END = "<!-- baselines-llmlight:start -->", "<!-- baselines-llmlight:end -->"
 DATASETS = ("jinan_1", "jinan_2", "jinan_3", "hangzhou_1", "hangzhou_2")
 #: The RL baselines of LLMLight's Table 2, in its order (worst to best published ATT).
 ALGOS = ("mplight", "colight", "advanced_colight")
@@ -173,6 +176,18 @@ def table(rows: list[dict]) -> list[str]:
     return out
 
 
+def update_readme(lines: list[str]) -> bool:
+    """The table between the README's markers; False (and the README left alone) without them."""
+    text = README.read_text()
+    start, end = text.find(BEGIN), text.find(END)
+    if start < 0 or end < start:
+        print(f"README has no {BEGIN} ... {END} section; not updated", file=sys.stderr)
+        return False
+    body = BEGIN + "\n" + "\n".join(lines) + "\n" + END
+    README.write_text(text[:start] + body + text[end + len(END) :])
+    return True
+
+
 def main(argv: list[str] | None = None) -> int:
     parser = argparse.ArgumentParser(
         description=__doc__, formatter_class=argparse.RawDescriptionHelpFormatter
@@ -212,7 +227,10 @@ def main(argv: list[str] | None = None) -> int:
             [lines],
             note=f"LLMLight protocol, {args.rounds} rounds of one episode, seed {args.seed}",
         )
-        print(f"wrote {path} and appended to benchmarks/RESULTS.md")
+        readme = update_readme(lines)
+        print(
+            f"wrote {path}, appended to benchmarks/RESULTS.md{', README updated' if readme else ''}"
+        )
     return 0
 
 

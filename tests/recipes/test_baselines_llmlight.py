@@ -39,3 +39,15 @@ def test_two_rounds_beside_table_2_then_read_back(data_dir, tmp_path, capsys):
     assert baselines_llmlight.main(argv) == 0
     assert "done (2 rounds), read back" in capsys.readouterr().out
     assert len(json.loads((run / "walltime.json").read_text())) == 1
+
+
+def test_the_table_goes_between_the_readme_markers(tmp_path, monkeypatch):
+    readme = tmp_path / "README.md"
+    begin, end = baselines_llmlight.BEGIN, baselines_llmlight.END
+    readme.write_text(f"# title\n\n{begin}\nold table\n{end}\n\nafter\n")
+    monkeypatch.setattr(baselines_llmlight, "README", readme)
+    assert baselines_llmlight.update_readme(["| a |", "|---|"])
+    assert readme.read_text() == f"# title\n\n{begin}\n| a |\n|---|\n{end}\n\nafter\n"
+    readme.write_text("no markers\n")
+    assert not baselines_llmlight.update_readme(["| a |"])
+    assert readme.read_text() == "no markers\n"
