@@ -6,8 +6,8 @@ minibatches over a ``replay_sample``-step sample, thousands of small updates per
 fit, not the simulation, is most of a round's time. Two changes made it cheaper:
 
 * threads: the env's parallel numba kernel runs on OpenMP, which torch shares, and left torch at
-  numba's thread count (2 here) whatever ``experiment.threads`` said; the recipes now set it
-  back after every collection (:func:`recipes.mappo.learner_threads`);
+  numba's thread count (2 here) whatever ``experiment.threads`` said; the TorchRL env now puts
+  it back after every kernel call (``c2t_env.torch_env``);
 * targets once: the target network is fixed during an iteration, so ``max_a Q_target(s', a)``
   is computed in one forward pass over the sample (what the authors' ``prepare_Xs_Y`` does
   before Keras' ``fit``) instead of once per minibatch.
@@ -90,11 +90,12 @@ def time_fit(
     loss.load_state_dict(state["loss"])
     optimizer = torch.optim.Adam(loss.value_network_params.values(True, True), lr=cfg.algo.lr)
     algo = OmegaConf.merge(cfg.algo, {"epochs": passes, "patience": 0})
-    first = {}
+    updates = 0
     original = optimizer.step
 
     def step(*args, **kwargs):  # counts the updates
-        first["n"] = first.get("n", 0) + 1
+        nonlocal updates
+        updates += 1
         return original(*args, **kwargs)
 
     optimizer.step = step
@@ -102,7 +103,7 @@ def time_fit(
     t0 = time.perf_counter()
     metrics = dqn.fit(loss, optimizer, buffer, algo, precompute_targets=precompute)
     elapsed = time.perf_counter() - t0
-    return elapsed / first["n"], metrics["losses/loss"]
+    return elapsed / updates, metrics["losses/loss"]
 
 
 def main(argv: list[str] | None = None) -> int:
@@ -129,7 +130,7 @@ def main(argv: list[str] | None = None) -> int:
         cfg, loss, buffer = setup(args.env, algo_name, args.num_envs)
         state = {"loss": copy.deepcopy(loss.state_dict())}
         # before: the target network per minibatch, on the 2 threads the env's OpenMP kernel
-        # left torch at (recipes.mappo.learner_threads); then each change alone
+        # left torch at before c2t_env.torch_env put it back; then each change alone
         cases = {"before": (False, 2), "threads_1": (False, 1), "after": (True, 1)}
         times: dict[str, list[float]] = {c: [] for c in cases}
         losses: dict[str, float] = {}

@@ -43,6 +43,18 @@ from c2t_env.vector import INFO_KEYS, VectorTrafficEnv
 GROUP = "tls"  # the agent group, as PettingZooWrapper names C2T's agents tls_0, tls_1, ...
 
 
+def _keeping_torch_threads(call, *args, **kwargs):
+    """``call(*args, **kwargs)`` (the batched kernel's reset or step), then torch's CPU thread
+    count put back: the kernel runs on numba's OpenMP layer, whose runtime torch shares, and
+    each launch leaves it at numba's thread count (2 here) whatever ``torch.set_num_threads``
+    said, so the policy and the learner between steps would run on that many threads."""
+    threads = torch.get_num_threads()
+    try:
+        return call(*args, **kwargs)
+    finally:
+        torch.set_num_threads(threads)
+
+
 class TrafficTorchEnv(EnvBase):
     """``B`` copies of the traffic env as one TorchRL env (``batch_size=[B]``).
 
@@ -208,13 +220,13 @@ class TrafficTorchEnv(EnvBase):
         seeds = None
         if self._seeds is not None:
             seeds = [self._seeds[b] for b in np.flatnonzero(which).tolist()]
-        obs = self.vector.reset(seeds=seeds, mask=which)
+        obs = _keeping_torch_threads(self.vector.reset, seeds=seeds, mask=which)
         self._blank = self._blank_table()
         return self._output(obs, None, self._infos(), np.zeros(self.num_envs, dtype=bool))
 
     def _step(self, tensordict: TensorDictBase) -> TensorDictBase:
         actions = tensordict.get((GROUP, "action")).cpu().numpy()
-        out = self.vector.step(actions)
+        out = _keeping_torch_threads(self.vector.step, actions)
         reward = out.reward
         mix = self.reward_mix
         if mix is None:

@@ -68,6 +68,7 @@ Outputs in the run directory as :mod:`recipes.mappo`'s: ``metrics.csv``, ``eval.
 from __future__ import annotations
 
 import collections
+import functools
 import json
 import logging
 import math
@@ -462,6 +463,7 @@ def epsilon(algo: DQNAlgoConfig | DictConfig, iteration: int) -> float:
 TARGET_KEY = ("next", GROUP, "target_value")
 
 
+@functools.cache
 def _frozen_target_td0():
     """TorchRL's ``TD0Estimator`` that takes the bootstrap value from :data:`TARGET_KEY` when a
     batch carries it, instead of running the target network on every minibatch."""
@@ -507,11 +509,9 @@ def make_loss(qnet, env, algo: DQNAlgoConfig | DictConfig):
     estimator = _frozen_target_td0()(
         gamma=float(algo.gamma), value_network=loss.value_network, differentiable=True
     )
+    keys = loss.tensor_keys
     estimator.set_keys(
-        value=(GROUP, "chosen_action_value"),
-        reward=(GROUP, "reward"),
-        done=(GROUP, "done"),
-        terminated=(GROUP, "terminated"),
+        value=keys.value, reward=keys.reward, done=keys.done, terminated=keys.terminated
     )
     loss.make_value_estimator(estimator)
     return loss
@@ -523,15 +523,11 @@ def _with_targets(loss_module, sample):
     during the passes, so it keeps the per-minibatch path (``sample`` returned as is)."""
     from torchrl.envs.utils import step_mdp
 
-    keys = [
-        (GROUP, "observation"),
-        (GROUP, "action"),
-        ("next", GROUP, "reward"),
-        ("next", GROUP, "done"),
-        ("next", GROUP, "terminated"),
-    ]
     if loss_module.double_dqn:
         return sample
+    tk = loss_module.tensor_keys
+    keys = [*loss_module.value_network.in_keys, tk.action]
+    keys += [("next", *_nested(k)) for k in (tk.reward, tk.done, tk.terminated)]
     with torch.no_grad():
         step = step_mdp(sample, keep_other=False)
         with loss_module.target_value_network_params.to_module(
@@ -539,8 +535,12 @@ def _with_targets(loss_module, sample):
         ):
             loss_module.value_network(step)
         out = sample.select(*keys)
-        out.set(TARGET_KEY, step.get((GROUP, "chosen_action_value")))
+        out.set(TARGET_KEY, step.get(tk.value))
     return out
+
+
+def _nested(key) -> tuple:
+    return key if isinstance(key, tuple) else (key,)
 
 
 # ----------------------------------------------------------------------------- training
@@ -686,7 +686,6 @@ def train(cfg: DictConfig, out_dir: str | Path | None = None) -> TrainResult:
     t_start = t_iter = time.perf_counter()
     for offset, batch in enumerate(collector):
         it = start_iter + offset
-        mappo.learner_threads(exp)
         frames += batch.numel()
         if wrapper is not None:
             for ret in episode_ext_returns(batch):

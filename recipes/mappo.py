@@ -623,17 +623,6 @@ class TrainResult:
     frames: int
 
 
-def learner_threads(exp) -> None:
-    """Set torch's CPU threads to ``experiment.threads`` again, after every collection.
-
-    The env's parallel numba kernel runs on OpenMP, whose runtime torch shares: each kernel
-    launch leaves OpenMP, and so ``torch.get_num_threads()``, at numba's thread count (2 on
-    this machine, whatever ``torch.set_num_threads`` said), and the updates would then run on
-    that many threads, with OpenMP's passive waits between their small operations.
-    """
-    torch.set_num_threads(int(exp.threads))
-
-
 def seed_everything(seed: int) -> None:
     """Seed python, numpy and torch."""
     random.seed(seed)
@@ -811,7 +800,6 @@ def train(cfg: DictConfig, out_dir: str | Path | None = None) -> TrainResult:
     for offset, batch in enumerate(collector):
         it = start_iter + offset
         t_collected = time.perf_counter()
-        learner_threads(exp)
         frames += batch.numel()
         if wrapper is not None:
             for ret in episode_ext_returns(batch):
