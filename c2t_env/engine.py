@@ -274,6 +274,7 @@ class Engine:
         # lane-change shadows: at most one per lane at a time is far more than ever seen
         self._n_pool = self.network.n_lanes if self.lane_change else 0
         self._horizon_steps = 0
+        self._windows_checked = False
         self._extend_schedule(self._seconds_to_steps(horizon))
         self.reset(seed)
 
@@ -479,8 +480,9 @@ class Engine:
             self.dt,
             n_steps + noise,
         )
-        if getattr(self, "_veh_flow", None) is None:  # the first layout
+        if not self._windows_checked:  # once per scenario and dt: reseeds and twins share it
             _warn_stepped_over(flows, veh_flow, self.dt, n_steps)
+            self._windows_checked = True
         if noise:
             # each vehicle's shift is drawn by its place in the flow schedule, which does not
             # depend on how far ahead it is laid out; the vehicles leaving before n_steps, in
