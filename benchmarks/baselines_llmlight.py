@@ -66,6 +66,12 @@ def overrides(dataset: str, algo: str, rounds: int, eval_every: int, seed: int) 
     ]
 
 
+def walltimes(path: Path) -> list[float]:
+    """The wall seconds of each invocation that trained the run in ``path`` (none yet: [])."""
+    file = path / "walltime.json"
+    return json.loads(file.read_text()) if file.exists() else []
+
+
 def train_one(out: Path, dataset: str, algo: str, args) -> None:
     """Train (or resume, or skip if finished) one run; append its wall time."""
     from recipes.config import compose_config
@@ -86,11 +92,7 @@ def train_one(out: Path, dataset: str, algo: str, args) -> None:
     )
     t0 = time.perf_counter()
     train(cfg, path)
-    wall = (
-        json.loads((path / "walltime.json").read_text())
-        if (path / "walltime.json").exists()
-        else []
-    )
+    wall = walltimes(path)
     wall.append(time.perf_counter() - t0)
     (path / "walltime.json").write_text(json.dumps(wall))
 
@@ -119,11 +121,7 @@ def collect(out: Path, dataset: str, algo: str, args) -> dict | None:
             if row.get("eval/llm_att"):
                 curve.append((int(float(row["charts/iteration"])) + 1, float(row["eval/llm_att"])))
     published = LLMLIGHT_TABLE2.get((dataset, algo))
-    wall = (
-        json.loads((path / "walltime.json").read_text())
-        if (path / "walltime.json").exists()
-        else []
-    )
+    wall = walltimes(path)
     ours = {k: float(summary["eval"][k]) for k in METRICS}
     return {
         "dataset": dataset,
