@@ -195,8 +195,8 @@ class CityFlowEngine:
         ]
         self._emit_steps = np.asarray(engine.static.veh_emit_step)
         self._lane_ids = [net.lane_id(lane) for lane in range(net.n_lanes)]
-        self._dir = tempfile.mkdtemp(prefix="c2t-oracle-")
-        roadnet, flow = scenario_files(engine, self._dir)
+        work = tempfile.mkdtemp(prefix="c2t-oracle-")
+        roadnet, flow = scenario_files(engine, work)
         config = {
             "interval": self.dt,
             "seed": self.seed,
@@ -207,9 +207,10 @@ class CityFlowEngine:
             "laneChange": self.lane_change,
             "saveReplay": False,
         }
-        config_path = Path(self._dir) / "config.json"
+        config_path = Path(work) / "config.json"
         config_path.write_text(json.dumps(config))
         self._eng = cityflow.Engine(str(config_path), thread_num=int(thread_num))
+        shutil.rmtree(work, ignore_errors=True)  # read once: reset() does not read them again
         # never destroyed: CityFlow's destructor may deadlock (see the module docstring)
         ctypes.pythonapi.Py_IncRef(ctypes.py_object(self._eng))
         self.reset()
@@ -390,6 +391,54 @@ def _run(engine, controller_name: str, seconds: float, times: tuple[float, ...])
     return RunResult(engine.average_travel_time(), engine.counts(), lanes, wall, cpu)
 
 
+def _compare_engines(
+    scenario: str, seconds: float, green: float, yellow: float, lane_change: bool, seed: int
+) -> Engine:
+    from c2t_env.engine import SignalTiming
+    from c2t_env.scenarios import get_scenario
+
+    return Engine(
+        get_scenario(scenario),
+        timing=SignalTiming(green, yellow, 0.0),
+        seed=seed,
+        horizon=seconds,
+        lane_change=lane_change,
+    )
+
+
+def _cityflow_in_child() -> None:
+    """Child side of :func:`compare`'s ``fresh_process``: arguments as JSON on stdin, the
+    CityFlow run's :class:`RunResult` as JSON on stdout."""
+    a = json.loads(sys.stdin.read())
+    ours = _compare_engines(
+        a["scenario"], a["seconds"], a["green"], a["yellow"], a["lane_change"], a["seed"]
+    )
+    theirs = CityFlowEngine(ours, lane_change=a["lane_change"], seed=a["seed"])
+    r = _run(theirs, a["controller"], a["seconds"], tuple(a["snapshot_times"]))
+    lanes = [[t, v.tolist()] for t, v in r.lane_counts.items()]
+    out = {"att": r.att, "counts": r.counts, "lanes": lanes, "wall_s": r.wall_s, "cpu_s": r.cpu_s}
+    sys.stdout.write(json.dumps(out))
+
+
+def _cityflow_fresh_process(args: dict) -> RunResult:
+    env = {**os.environ, "PYTHONHASHSEED": "0"}
+    code = "from c2t_env.oracle import _cityflow_in_child; _cityflow_in_child()"
+    done = subprocess.run(
+        [sys.executable, "-c", code],
+        input=json.dumps(args),
+        capture_output=True,
+        text=True,
+        env=env,
+        check=False,
+    )
+    if done.returncode != 0:
+        tail = "\n".join(done.stderr.splitlines()[-20:])
+        raise C2TError(f"CityFlow's run in a fresh process failed:\n{tail}")
+    r = json.loads(done.stdout)
+    lanes = {float(t): np.asarray(v, dtype=np.int32) for t, v in r["lanes"]}
+    return RunResult(r["att"], r["counts"], lanes, r["wall_s"], r["cpu_s"])
+
+
 def compare(
     scenario: str,
     controller: str,
@@ -400,6 +449,7 @@ def compare(
     lane_change: bool = False,
     seed: int = 0,
     snapshot_times: tuple[float, ...] = (300.0, 1800.0),
+    fresh_process: bool = False,
 ) -> Comparison:
     """Run ``controller`` on ``scenario`` in C2T and in CityFlow and collect both results.
 
@@ -407,26 +457,40 @@ def compare(
     through the transition phase (phase 0), no all-red, dt 1 s. With ``lane_change`` both engines
     change lanes (CityFlow's ``laneChange``).
 
+    With ``fresh_process`` CityFlow runs in a new interpreter (hash seed 0) rather than in this
+    one. CityFlow breaks ties between a step's lane changes by its vehicles' memory addresses
+    (an unstable sort over a pointer-ordered set), so under lane changing its run depends on the
+    heap it allocates from: in a long-lived process (a test session) on whatever ran before. A
+    fresh process does not make it deterministic (address-space randomisation remains; measured:
+    its ATT varies in the fifth digit) but draws from the heap a standalone run has.
+
     Raises:
         OracleUnavailableError: If CityFlow is not installed.
+        C2TError: If the fresh process fails (with its last lines of error output).
     """
-    from c2t_env.engine import SignalTiming
-    from c2t_env.scenarios import get_scenario
-
-    ours = Engine(
-        get_scenario(scenario),
-        timing=SignalTiming(green, yellow, 0.0),
-        seed=seed,
-        horizon=seconds,
-        lane_change=lane_change,
-    )
-    theirs = CityFlowEngine(ours, lane_change=lane_change, seed=seed)
+    ours = _compare_engines(scenario, seconds, green, yellow, lane_change, seed)
+    if fresh_process:
+        theirs = _cityflow_fresh_process(
+            {
+                "scenario": scenario,
+                "controller": controller,
+                "seconds": seconds,
+                "green": green,
+                "yellow": yellow,
+                "lane_change": lane_change,
+                "seed": seed,
+                "snapshot_times": list(snapshot_times),
+            }
+        )
+    else:
+        theirs = _run(
+            CityFlowEngine(ours, lane_change=lane_change, seed=seed),
+            controller,
+            seconds,
+            snapshot_times,
+        )
     return Comparison(
-        scenario,
-        controller,
-        lane_change,
-        _run(ours, controller, seconds, snapshot_times),
-        _run(theirs, controller, seconds, snapshot_times),
+        scenario, controller, lane_change, _run(ours, controller, seconds, snapshot_times), theirs
     )
 
 
@@ -538,6 +602,7 @@ def llmlight_cityflow(
     }
     Path(work, "config.json").write_text(json.dumps(config))
     eng = cityflow.Engine(str(Path(work, "config.json")), thread_num=1)
+    shutil.rmtree(work, ignore_errors=True)
     ctypes.pythonapi.Py_IncRef(ctypes.py_object(eng))
 
     phase = [1] * n  # Intersection.current_phase_index (-1 during the yellow)
