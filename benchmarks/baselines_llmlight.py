@@ -12,8 +12,10 @@ published order among the RL baselines (Advanced-CoLight best, MPLight worst) ho
 Every run checkpoints every 5 rounds under ``--out`` and resumes where it stopped when started
 again (a killed run loses at most 5 rounds); finished runs are read back, not rerun. Each run
 records its wall time per invocation (``walltime.json``; a killed invocation's time is lost).
-Runs of different algos can go in separate processes (``--algos`` split) on separate cores;
-``--table-only`` then collects them.
+Runs of different algos or seeds can go in separate processes (``--algos`` or ``--seeds``
+split) on separate cores; ``--table-only`` then collects them. With several ``--seeds`` each
+row is the mean ± std over the seeds (and lists each seed's ATT), and the published order is
+judged on the means.
 
 ``--write`` appends the table (with the rounds, seeds, wall times and each run's ATT over
 rounds) to ``benchmarks/RESULTS.md`` and ``benchmarks/results/baselines_llmlight.json``, and
@@ -22,7 +24,9 @@ puts the table in the README between its ``baselines-llmlight`` markers.
 Usage::
 
     python benchmarks/baselines_llmlight.py --datasets jinan_1 --algos mplight advanced_colight
-    python benchmarks/baselines_llmlight.py --datasets jinan_1 --table-only --write
+    python benchmarks/baselines_llmlight.py --datasets hangzhou_2 --seeds 1 2
+    python benchmarks/baselines_llmlight.py --datasets jinan_1 hangzhou_2 --seeds 0 1 2 \\
+        --table-only --write
 """
 
 from __future__ import annotations
@@ -31,6 +35,7 @@ import argparse
 import csv
 import json
 import math
+import statistics
 import sys
 import time
 import warnings
@@ -72,22 +77,22 @@ def walltimes(path: Path) -> list[float]:
     return json.loads(file.read_text()) if file.exists() else []
 
 
-def train_one(out: Path, dataset: str, algo: str, args) -> None:
+def train_one(out: Path, dataset: str, algo: str, seed: int, args) -> None:
     """Train (or resume, or skip if finished) one run; append its wall time."""
     from recipes.config import compose_config
     from recipes.dqn import train
 
-    path = run_dir(out, dataset, algo, args.seed)
+    path = run_dir(out, dataset, algo, seed)
     path.mkdir(parents=True, exist_ok=True)
     if finished(path, args.rounds):
-        print(f"{dataset} {algo}: done ({args.rounds} rounds), read back", flush=True)
+        print(f"{dataset} {algo} seed {seed}: done ({args.rounds} rounds), read back", flush=True)
         return
-    over = overrides(dataset, algo, args.rounds, args.eval_every, args.seed)
+    over = overrides(dataset, algo, args.rounds, args.eval_every, seed)
     resume = (path / "checkpoint.pt").exists()
     cfg = compose_config([*over, f"experiment.resume={str(resume).lower()}"])
     print(
-        f"{dataset} {algo}: {'resuming' if resume else 'starting'}: python -m recipes.dqn "
-        + " ".join(over),
+        f"{dataset} {algo} seed {seed}: {'resuming' if resume else 'starting'}: "
+        "python -m recipes.dqn " + " ".join(over),
         flush=True,
     )
     t0 = time.perf_counter()
@@ -106,12 +111,12 @@ def finished(path: Path, rounds: int) -> bool:
     return int(cfg["experiment"]["iterations"]) == rounds
 
 
-def collect(out: Path, dataset: str, algo: str, args) -> dict | None:
+def collect(out: Path, dataset: str, algo: str, seed: int, args) -> dict | None:
     """A finished run's final metrics, wall time, curve of LLMLight's ATT, and the published
     numbers; ``None`` when the run has not finished."""
     from c2t_env.oracle import LLMLIGHT_TABLE2
 
-    path = run_dir(out, dataset, algo, args.seed)
+    path = run_dir(out, dataset, algo, seed)
     if not finished(path, args.rounds):
         return None
     summary = json.loads((path / "eval.json").read_text())
@@ -127,7 +132,7 @@ def collect(out: Path, dataset: str, algo: str, args) -> dict | None:
         "dataset": dataset,
         "algo": algo,
         "rounds": args.rounds,
-        "seed": args.seed,
+        "seed": seed,
         "frames": summary["frames"],
         "ours": ours,
         "published": dict(zip(METRICS, published, strict=True)) if published else None,
@@ -137,12 +142,44 @@ def collect(out: Path, dataset: str, algo: str, args) -> dict | None:
         "wall_s": sum(wall),
         "invocations": len(wall),
         "command": "python -m recipes.dqn "
-        + " ".join(overrides(dataset, algo, args.rounds, args.eval_every, args.seed)),
+        + " ".join(overrides(dataset, algo, args.rounds, args.eval_every, seed)),
     }
 
 
+def aggregate(runs: list[dict]) -> list[dict]:
+    """One row per (dataset, algo): the metrics' mean and standard deviation over its seeds
+    (population std; 0 for one seed), the share of the mean ATT off the published one, each
+    seed's ATT, the mean of each seed's best evaluated ATT, and the wall time per run."""
+    groups: dict[tuple[str, str], list[dict]] = {}
+    for r in runs:
+        groups.setdefault((r["dataset"], r["algo"]), []).append(r)
+    rows = []
+    for (dataset, algo), group in groups.items():
+        group.sort(key=lambda r: r["seed"])
+        ours = {k: statistics.fmean(r["ours"][k] for r in group) for k in METRICS}
+        std = {k: statistics.pstdev(r["ours"][k] for r in group) for k in METRICS}
+        published = group[0]["published"]
+        bests = [r["best_round_att"][1] for r in group if r["best_round_att"]]
+        rows.append(
+            {
+                "dataset": dataset,
+                "algo": algo,
+                "rounds": group[0]["rounds"],
+                "seeds": [r["seed"] for r in group],
+                "ours": ours,
+                "std": std,
+                "att_per_seed": [r["ours"]["llm_att"] for r in group],
+                "published": published,
+                "att_off": ours["llm_att"] / published["llm_att"] - 1.0 if published else math.nan,
+                "best_round_att_mean": statistics.fmean(bests) if bests else None,
+                "wall_s_per_run": statistics.fmean(r["wall_s"] for r in group),
+            }
+        )
+    return rows
+
+
 def order_holds(rows: list[dict], dataset: str) -> str:
-    """Whether this dataset's runs rank Advanced-CoLight best and MPLight worst by ATT."""
+    """Whether this dataset's rows rank Advanced-CoLight best and MPLight worst by (mean) ATT."""
     att = {r["algo"]: r["ours"]["llm_att"] for r in rows if r["dataset"] == dataset}
     if not {"mplight", "advanced_colight"} <= att.keys() or len(att) < 2:
         return "-"
@@ -152,24 +189,30 @@ def order_holds(rows: list[dict], dataset: str) -> str:
 
 
 def table(rows: list[dict]) -> list[str]:
-    """The markdown table of the finished runs."""
+    """The markdown table of :func:`aggregate`'s rows."""
 
-    def fmt(m: dict | None) -> str:
-        return " / ".join(f"{m[k]:.2f}" for k in METRICS) if m else "-"
+    def fmt(m: dict | None, std: dict | None = None) -> str:
+        if not m:
+            return "-"
+        if std is None or all(std[k] == 0 for k in METRICS):
+            return " / ".join(f"{m[k]:.2f}" for k in METRICS)
+        return " / ".join(f"{m[k]:.2f} ± {std[k]:.2f}" for k in METRICS)
 
     out = [
-        "| flow | baseline | rounds | ours ATT / AQL / AWT (final round) | LLMLight Table 2 | "
-        "ATT vs published | best evaluated round: ATT | wall (min) | published order holds |",
-        "|---|---|---|---|---|---|---|---|---|",
+        "| flow | baseline | rounds | seeds | ours ATT / AQL / AWT (final round; mean ± std) | "
+        "ATT per seed | LLMLight Table 2 | ATT vs published | best evaluated ATT (mean) | "
+        "wall per run (min) | published order holds |",
+        "|---|---|---|---|---|---|---|---|---|---|---|",
     ]
     for r in rows:
-        best = r["best_round_att"]
+        best = r["best_round_att_mean"]
         off = "-" if math.isnan(r["att_off"]) else f"{100 * r['att_off']:+.1f} %"
         out.append(
-            f"| {r['dataset']} | {r['algo']} | {r['rounds']} | {fmt(r['ours'])} | "
-            f"{fmt(r['published'])} | {off} | "
-            f"{f'round {best[0]}: {best[1]:.2f}' if best else '-'} | {r['wall_s'] / 60:.0f} | "
-            f"{order_holds(rows, r['dataset'])} |"
+            f"| {r['dataset']} | {r['algo']} | {r['rounds']} | "
+            f"{','.join(map(str, r['seeds']))} | {fmt(r['ours'], r['std'])} | "
+            f"{', '.join(f'{a:.2f}' for a in r['att_per_seed'])} | {fmt(r['published'])} | "
+            f"{off} | {f'{best:.2f}' if best is not None else '-'} | "
+            f"{r['wall_s_per_run'] / 60:.0f} | {order_holds(rows, r['dataset'])} |"
         )
     return out
 
@@ -194,7 +237,9 @@ def main(argv: list[str] | None = None) -> int:
     parser.add_argument("--algos", nargs="+", default=list(ALGOS), help="DQN baselines")
     parser.add_argument("--rounds", type=int, default=100, help="rounds (LLMTSCS: 100)")
     parser.add_argument("--eval-every", type=int, default=5, help="evaluate every N rounds")
-    parser.add_argument("--seed", type=int, default=0)
+    parser.add_argument(
+        "--seeds", nargs="+", type=int, default=[0], help="training seeds (mean ± std over them)"
+    )
     parser.add_argument(
         "--out", type=Path, default=ROOT / "outputs" / "baselines_llmlight", help="run folders"
     )
@@ -207,23 +252,27 @@ def main(argv: list[str] | None = None) -> int:
     if not args.table_only:
         for dataset in args.datasets:
             for algo in args.algos:
-                train_one(args.out, dataset, algo, args)
-    rows = [
+                for seed in args.seeds:
+                    train_one(args.out, dataset, algo, seed, args)
+    runs = [
         r
         for dataset in args.datasets
         for algo in args.algos
-        if (r := collect(args.out, dataset, algo, args)) is not None
+        for seed in args.seeds
+        if (r := collect(args.out, dataset, algo, seed, args)) is not None
     ]
+    rows = aggregate(runs)
     lines = table(rows)
     print("\n".join(lines))
     if args.write and rows:
-        meta = run_meta(rounds=args.rounds, seed=args.seed, datasets=args.datasets)
-        path = write_results("baselines_llmlight", meta, rows)
+        seeds = ",".join(map(str, args.seeds))
+        meta = run_meta(rounds=args.rounds, seeds=seeds, datasets=args.datasets)
+        path = write_results("baselines_llmlight", {**meta, "runs": runs}, rows)
         append_block(
             "baselines_llmlight",
             meta,
             [lines],
-            note=f"LLMLight protocol, {args.rounds} rounds of one episode, seed {args.seed}",
+            note=f"LLMLight protocol, {args.rounds} rounds of one episode, seeds {seeds}",
         )
         readme = update_readme(lines)
         print(

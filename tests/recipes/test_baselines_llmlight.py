@@ -29,10 +29,13 @@ def test_two_rounds_beside_table_2_then_read_back(data_dir, tmp_path, capsys):
     row = next(line for line in printed.splitlines() if line.startswith("| jinan_1 | mplight"))
     cells = [c.strip() for c in row.strip("|").split("|")]
     assert cells[2] == "2"
-    assert cells[4] == "307.82 / 215.93 / 97.88"  # LLMLight Table 2, MPLight on Jinan 1
-    ours = float(cells[3].split(" / ")[0])
-    assert cells[5] == f"{100 * (ours / 307.82 - 1):+.1f} %"
-    assert cells[6] == f"round 2: {ours:.2f}"  # evaluated once, after the last round
+    assert cells[3] == "0"  # the seed
+    assert cells[6] == "307.82 / 215.93 / 97.88"  # LLMLight Table 2, MPLight on Jinan 1
+    ours = float(cells[4].split(" / ")[0])
+    assert ours == pytest.approx(summary["eval"]["llm_att"], abs=0.005)
+    assert cells[5] == f"{ours:.2f}"  # one seed
+    assert cells[7] == f"{100 * (ours / 307.82 - 1):+.1f} %"
+    assert cells[8] == f"{ours:.2f}"  # evaluated once, after the last round
     assert len(json.loads((run / "walltime.json").read_text())) == 1
 
     # a finished run is read back, not trained again
@@ -51,3 +54,47 @@ def test_the_table_goes_between_the_readme_markers(tmp_path, monkeypatch):
     readme.write_text("no markers\n")
     assert not baselines_llmlight.update_readme(["| a |"])
     assert readme.read_text() == "no markers\n"
+
+
+def _run(dataset, algo, seed, att, best=None):
+    published = {"llm_att": 300.0, "aql": 100.0, "awt": 50.0}
+    ours = {"llm_att": att, "aql": att / 3, "awt": att / 6}
+    return {
+        "dataset": dataset,
+        "algo": algo,
+        "rounds": 100,
+        "seed": seed,
+        "ours": ours,
+        "published": published,
+        "best_round_att": (90, best if best is not None else att),
+        "wall_s": 600.0 * (seed + 1),
+    }
+
+
+def test_seeds_are_averaged_and_the_order_judged_on_the_means():
+    runs = [
+        _run("hangzhou_2", "mplight", 0, 350.0),
+        _run("hangzhou_2", "mplight", 1, 340.0, best=330.0),
+        _run("hangzhou_2", "colight", 0, 354.0),
+        _run("hangzhou_2", "colight", 1, 330.0),  # mean 342: better than MPLight's 345
+        _run("hangzhou_2", "advanced_colight", 0, 320.0),
+    ]
+    rows = {r["algo"]: r for r in baselines_llmlight.aggregate(runs)}
+    mp = rows["mplight"]
+    assert mp["seeds"] == [0, 1]
+    assert mp["ours"]["llm_att"] == 345.0
+    assert mp["std"]["llm_att"] == 5.0
+    assert mp["att_per_seed"] == [350.0, 340.0]
+    assert mp["att_off"] == pytest.approx(345.0 / 300.0 - 1.0)
+    assert mp["best_round_att_mean"] == 340.0  # (350 + 330) / 2
+    assert mp["wall_s_per_run"] == 900.0
+    assert rows["advanced_colight"]["std"]["llm_att"] == 0.0
+    lines = baselines_llmlight.table(list(rows.values()))
+    cells = [c.strip() for c in lines[2].strip("|").split("|")]
+    assert cells[3] == "0,1"
+    assert cells[4] == "345.00 ± 5.00 / 115.00 ± 1.67 / 57.50 ± 0.83"
+    assert cells[5] == "350.00, 340.00"
+    assert cells[9] == "15"
+    assert cells[10] == "yes (best advanced_colight, worst mplight)"
+    one_seed = [c.strip() for c in lines[4].strip("|").split("|")]
+    assert one_seed[4] == "320.00 / 106.67 / 53.33"  # no ± for a single seed
