@@ -408,6 +408,11 @@ class Engine:
                 road = int(net.lane_road[net.lanelink_end_lane[link]])
                 groups.setdefault(road, []).append(link)
             out_by_road[lane] = groups
+        lists = (
+            net.road_lane_offsets.tolist(),
+            net.lanelink_end_lane.tolist(),
+            net.lane_index.tolist(),
+        )
         route_ids: dict[tuple[int, ...], int] = {}
         flow_route = np.empty(flows.n_flows, dtype=np.int32)
         route_offsets = [0]
@@ -424,7 +429,7 @@ class Engine:
                 route_roads.extend(route)
                 route_offsets.append(len(route_roads))
                 link_offsets.append(len(link_table))
-                table, first = self._route_table(route, out_by_road, max_lanes)
+                table, first = self._route_table(route, out_by_road, max_lanes, lists)
                 link_table.extend(table)
                 first_lanes.append(first)
             flow_route[f] = rid
@@ -439,13 +444,15 @@ class Engine:
         }
 
     def _route_table(
-        self, route: tuple[int, ...], out_by_road: dict, max_lanes: int
+        self, route: tuple[int, ...], out_by_road: dict, max_lanes: int, lists: tuple
     ) -> tuple[list[int], np.ndarray]:
-        net = self.network
+        # lists: the network's road_lane_offsets, lanelink_end_lane and lane_index as Python
+        # lists (a numpy scalar read per lane and link made this most of Engine construction)
+        road_lane_offsets, lanelink_end_lane, lane_index = lists
         n = len(route)
 
         def lanes_of(road: int) -> range:
-            return range(int(net.road_lane_offsets[road]), int(net.road_lane_offsets[road + 1]))
+            return range(road_lane_offsets[road], road_lane_offsets[road + 1])
 
         # feasible[i]: lanes of route[i] from which the rest of the route can be driven
         feasible: list[set[int]] = [set() for _ in range(n)]
@@ -454,16 +461,16 @@ class Engine:
         for i in range(n - 2, -1, -1):
             for lane in lanes_of(route[i]):
                 best, best_diff = -1, None
-                for link in out_by_road[lane].get(route[i + 1], []):
-                    end = int(net.lanelink_end_lane[link])
+                for link in out_by_road[lane].get(route[i + 1], ()):
+                    end = lanelink_end_lane[link]
                     if end not in feasible[i + 1]:
                         continue
-                    diff = abs(int(net.lane_index[end]) - int(net.lane_index[lane]))
+                    diff = abs(lane_index[end] - lane_index[lane])
                     if best_diff is None or diff < best_diff:
                         best, best_diff = link, diff
                 if best >= 0:
                     feasible[i].add(lane)
-                    table[i * max_lanes + int(net.lane_index[lane])] = best
+                    table[i * max_lanes + lane_index[lane]] = best
         first = np.asarray(sorted(feasible[0]) or list(lanes_of(route[0])), dtype=np.int32)
         return table, first
 
