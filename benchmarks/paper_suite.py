@@ -903,6 +903,41 @@ def plot_series(panels: dict[str, dict[str, list[dict]]], path: Path, title: str
     plt.close(fig)
 
 
+# ----------------------------------------------------------------------------- README
+README = ROOT / "README.md"
+FIGURES = ROOT / "docs" / "paper_suite"
+
+
+def readme_markers(name: str) -> tuple[str, str]:
+    """The README comments between which suite ``name``'s latest paper-budget tables go."""
+    return f"<!-- paper-suite-{name}:start -->", f"<!-- paper-suite-{name}:end -->"
+
+
+def update_readme(result: SuiteResult, caption: str, readme: Path | None = None) -> bool:
+    """Put ``result``'s tables, under ``caption``, and its figures (copied to ``docs/
+    paper_suite/``, the README's copy) between the suite's README markers, replacing what was
+    there. Returns False, leaving the README alone, when it has no such markers (a missing
+    section is added by hand, where it belongs)."""
+    readme = README if readme is None else readme
+    begin, end = readme_markers(result.name)
+    text = readme.read_text()
+    start, stop = text.find(begin), text.find(end)
+    if start < 0 or stop < start:
+        print(f"{readme.name} has no {begin} ... {end} section; not updated", file=sys.stderr)
+        return False
+    parts = [caption, *("\n".join(t) for t in result.tables)]
+    figures = readme.parent / FIGURES.relative_to(ROOT)
+    for fig in result.figures:
+        if fig.exists():
+            figures.mkdir(parents=True, exist_ok=True)
+            (figures / fig.name).write_bytes(fig.read_bytes())
+            rel = (figures / fig.name).relative_to(readme.parent).as_posix()
+            parts.append(f"![{fig.stem}]({rel})")
+    body = begin + "\n" + "\n\n".join(parts) + "\n" + end
+    readme.write_text(text[:start] + body + text[stop + len(end) :])
+    return True
+
+
 # ----------------------------------------------------------------------------- main
 def run_suites(
     suites: list[str],
@@ -966,6 +1001,13 @@ def run_suites(
             write_results(f"paper_suite_{name}", meta, result.rows)
             note = f"paper_suite --suite {name} --budget {budget}, seeds {list(seeds)}"
             append_block(f"paper_suite {name}", meta, tables, note)
+            if budget == "paper":
+                caption = (
+                    f"*{meta['date'][:10]}, commit {meta['commit']}, budget {budget}, seeds "
+                    f"{', '.join(map(str, seeds))}, {wall / 60:.0f} min on {meta['cpus']} cores "
+                    "(wall time of every run: `benchmarks/RESULTS.md`).*"
+                )
+                update_readme(result, caption)
         results[name] = result
     return results
 

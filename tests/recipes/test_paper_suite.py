@@ -103,3 +103,33 @@ def test_bad_suite_and_budget_are_named():
         paper_suite.run_suites(["nope"], budget="quick", out="unused")
     with pytest.raises(paper_suite.SuiteError, match="--budget must be one of"):
         paper_suite.run_suites(["main"], budget="huge", out="unused")
+
+
+def test_a_suites_tables_and_figures_go_between_its_readme_markers(quick, tmp_path):
+    _, results = quick
+    ablation = results["ablation"]
+    assert ablation.figures
+    begin, end = paper_suite.readme_markers("ablation")
+    other = "\n".join(paper_suite.readme_markers("main"))
+    readme = tmp_path / "README.md"
+    readme.write_text(f"# t\n\n{begin}\nold\n{end}\n\n{other}\n")
+    assert paper_suite.update_readme(ablation, "*caption*", readme)
+    text = readme.read_text()
+    section = text[text.index(begin) : text.index(end)]
+    assert "old" not in section and "*caption*" in section
+    assert "\n".join(ablation.tables[-1]) in section
+    for fig in ablation.figures:
+        copy = tmp_path / "docs" / "paper_suite" / fig.name
+        assert copy.read_bytes() == fig.read_bytes()
+        assert f"(docs/paper_suite/{fig.name})" in section
+    assert text.endswith(f"{other}\n")  # the other suites' sections are left alone
+    readme.write_text("no markers\n")
+    assert not paper_suite.update_readme(ablation, "*caption*", readme)
+    assert readme.read_text() == "no markers\n"
+
+
+def test_the_readme_has_a_section_for_every_suite():
+    text = paper_suite.README.read_text()
+    for name in paper_suite.SUITES:
+        begin, end = paper_suite.readme_markers(name)
+        assert 0 <= text.find(begin) < text.find(end), name
