@@ -4,7 +4,9 @@ Trains each ``--algos`` baseline (``recipes.dqn``) on each ``--datasets`` flow w
 protocol of the published numbers: ``env.protocol=llmlight`` (30 s decisions with a 5 s yellow
 inside, lane changing), one episode per round (LLMTSCS ``run_<model>.py``: one generator),
 ``--rounds`` rounds (LLMTSCS: 100) with the authors' hyper-parameters (``conf/algo/``), then
-reports LLMLight's ATT / AQL / AWT (``llm_att``, ``aql``, ``awt``: its metric code, the same
+reports, as LLMTSCS's pipeline does (``last_10_results``), the mean over evaluations after each
+of the last 10 rounds (``experiment.eval_last=10``; runs trained before that option have the
+ones every ``--eval-every`` rounds only, and the table counts them) of LLMLight's ATT / AQL / AWT (``llm_att``, ``aql``, ``awt``: its metric code, the same
 the rule-based rows of ``benchmarks/cityflow_agreement.py`` reproduce to the digit) beside
 ``c2t_env.oracle.LLMLIGHT_TABLE2``, the share off the published ATT, and whether the
 published order among the RL baselines (Advanced-CoLight best, MPLight worst) holds.
@@ -57,6 +59,11 @@ def run_dir(out: Path, dataset: str, algo: str, seed: int) -> Path:
     return out / dataset / algo / f"seed{seed}"
 
 
+#: LLMTSCS's pipeline reports the mean test result over the last 10 rounds (``utils/pipeline.py``:
+#: ``last_10_results``); so does this table.
+LAST = 10
+
+
 def overrides(dataset: str, algo: str, rounds: int, eval_every: int, seed: int) -> list[str]:
     """The recipe overrides of one run (also what ``python -m recipes.dqn`` takes)."""
     return [
@@ -66,6 +73,7 @@ def overrides(dataset: str, algo: str, rounds: int, eval_every: int, seed: int) 
         "env.num_envs=1",  # LLMTSCS: one generator, one episode per round
         f"experiment.iterations={rounds}",
         f"experiment.eval_every={eval_every}",
+        f"experiment.eval_last={LAST}",  # an evaluation after each of the last 10 rounds
         "experiment.checkpoint_every=5",
         f"experiment.seed={seed}",
     ]
@@ -120,21 +128,26 @@ def collect(out: Path, dataset: str, algo: str, seed: int, args) -> dict | None:
     if not finished(path, args.rounds):
         return None
     summary = json.loads((path / "eval.json").read_text())
-    curve = []
+    curve, tail = [], []
     with open(path / "metrics.csv", newline="") as fh:
         for row in csv.DictReader(fh):
             if row.get("eval/llm_att"):
-                curve.append((int(float(row["charts/iteration"])) + 1, float(row["eval/llm_att"])))
+                done = int(float(row["charts/iteration"])) + 1
+                curve.append((done, float(row["eval/llm_att"])))
+                if done > args.rounds - LAST:
+                    tail.append({k: float(row[f"eval/{k}"]) for k in METRICS})
     published = LLMLIGHT_TABLE2.get((dataset, algo))
     wall = walltimes(path)
-    ours = {k: float(summary["eval"][k]) for k in METRICS}
+    ours = {k: statistics.fmean(t[k] for t in tail) for k in METRICS}
     return {
         "dataset": dataset,
         "algo": algo,
         "rounds": args.rounds,
         "seed": seed,
         "frames": summary["frames"],
-        "ours": ours,
+        "ours": ours,  # the mean over the evaluations after the last LAST rounds
+        "last_evaluations": len(tail),
+        "final": {k: float(summary["eval"][k]) for k in METRICS},
         "published": dict(zip(METRICS, published, strict=True)) if published else None,
         "att_off": ours["llm_att"] / published[0] - 1.0 if published else math.nan,
         "best_round_att": min(curve, key=lambda c: c[1]) if curve else None,
@@ -149,7 +162,8 @@ def collect(out: Path, dataset: str, algo: str, seed: int, args) -> dict | None:
 def aggregate(runs: list[dict]) -> list[dict]:
     """One row per (dataset, algo): the metrics' mean and standard deviation over its seeds
     (population std; 0 for one seed), the share of the mean ATT off the published one, each
-    seed's ATT, the mean of each seed's best evaluated ATT, and the wall time per run."""
+    seed's ATT and number of evaluations in the last rounds, the mean final-round ATT, and the
+    wall time per run."""
     groups: dict[tuple[str, str], list[dict]] = {}
     for r in runs:
         groups.setdefault((r["dataset"], r["algo"]), []).append(r)
@@ -159,7 +173,6 @@ def aggregate(runs: list[dict]) -> list[dict]:
         ours = {k: statistics.fmean(r["ours"][k] for r in group) for k in METRICS}
         std = {k: statistics.pstdev(r["ours"][k] for r in group) for k in METRICS}
         published = group[0]["published"]
-        bests = [r["best_round_att"][1] for r in group if r["best_round_att"]]
         rows.append(
             {
                 "dataset": dataset,
@@ -171,7 +184,8 @@ def aggregate(runs: list[dict]) -> list[dict]:
                 "att_per_seed": [r["ours"]["llm_att"] for r in group],
                 "published": published,
                 "att_off": ours["llm_att"] / published["llm_att"] - 1.0 if published else math.nan,
-                "best_round_att_mean": statistics.fmean(bests) if bests else None,
+                "last_evaluations": [r["last_evaluations"] for r in group],
+                "final_att_mean": statistics.fmean(r["final"]["llm_att"] for r in group),
                 "wall_s_per_run": statistics.fmean(r["wall_s"] for r in group),
             }
         )
@@ -199,19 +213,20 @@ def table(rows: list[dict]) -> list[str]:
         return " / ".join(f"{m[k]:.2f} ± {std[k]:.2f}" for k in METRICS)
 
     out = [
-        "| flow | baseline | rounds | seeds | ours ATT / AQL / AWT (final round; mean ± std) | "
-        "ATT per seed | LLMLight Table 2 | ATT vs published | best evaluated ATT (mean) | "
-        "wall per run (min) | published order holds |",
-        "|---|---|---|---|---|---|---|---|---|---|---|",
+        f"| flow | baseline | rounds | seeds | ours ATT / AQL / AWT (last {LAST} rounds; mean ± "
+        "std over seeds) | ATT per seed | evaluations in the last rounds | LLMLight Table 2 | "
+        "ATT vs published | final-round ATT (mean) | wall per run (min) | "
+        "published order holds |",
+        "|---|---|---|---|---|---|---|---|---|---|---|---|",
     ]
     for r in rows:
-        best = r["best_round_att_mean"]
         off = "-" if math.isnan(r["att_off"]) else f"{100 * r['att_off']:+.1f} %"
         out.append(
             f"| {r['dataset']} | {r['algo']} | {r['rounds']} | "
             f"{','.join(map(str, r['seeds']))} | {fmt(r['ours'], r['std'])} | "
-            f"{', '.join(f'{a:.2f}' for a in r['att_per_seed'])} | {fmt(r['published'])} | "
-            f"{off} | {f'{best:.2f}' if best is not None else '-'} | "
+            f"{', '.join(f'{a:.2f}' for a in r['att_per_seed'])} | "
+            f"{', '.join(map(str, r['last_evaluations']))} | {fmt(r['published'])} | "
+            f"{off} | {r['final_att_mean']:.2f} | "
             f"{r['wall_s_per_run'] / 60:.0f} | {order_holds(rows, r['dataset'])} |"
         )
     return out

@@ -174,6 +174,9 @@ class ExperimentConfig:
     seed: int = 0  # seeds python, numpy, torch, the env and the collector
     iterations: int = 20  # training iterations
     eval_every: int = 5  # evaluate every N iterations (and at the end)
+    # also evaluate after each of the last N iterations; eval.json's eval_last holds their mean
+    # (LLMTSCS reports its baselines' mean test result over the last 10 of 100 rounds)
+    eval_last: int = 0
     eval_seeds: list[int] = field(default_factory=lambda: [0])  # env seeds of the evaluation
     eval_scenarios: list[str] = field(default_factory=list)  # extra scenarios (default: env's)
     checkpoint_every: int = 5  # write a checkpoint every N iterations (0: never)

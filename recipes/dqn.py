@@ -707,7 +707,7 @@ def train(cfg: DictConfig, out_dir: str | Path | None = None) -> TrainResult:
             metrics["c2t/lambda"] = float(wrapper.lam)
         greedy.eps.fill_(epsilon(algo, it + 1))  # the next iteration's collection
         last = it == int(exp.iterations) - 1
-        if (exp.eval_every and (it + 1) % int(exp.eval_every) == 0) or last:
+        if mappo.eval_due(exp, it):
             ev = evaluate_policy(qnet, run_cfg, eval_seeds)
             # and LLMLight's travel time, the ATT its Table 2 reports for these baselines
             metrics.update({f"eval/{k}": ev[k] for k in (*EVAL_KEYS, "llm_att") if k in ev})
@@ -738,6 +738,7 @@ def train(cfg: DictConfig, out_dir: str | Path | None = None) -> TrainResult:
     collector.shutdown()
     summary = {
         "eval": final_eval,
+        "eval_last": mappo.last_evals_mean(logger.rows, exp),
         "eval_seeds": eval_seeds,
         "frames": frames,
         "wall_s": time.perf_counter() - t_start,

@@ -612,6 +612,35 @@ class MetricLogger:
 
 
 # ----------------------------------------------------------------------------- training
+def eval_due(exp: DictConfig, it: int) -> bool:
+    """Whether iteration ``it`` (from 0) ends with an evaluation: every ``experiment.eval_every``
+    iterations, after each of the last ``experiment.eval_last``, and after the last one."""
+    n, every = int(exp.iterations), int(exp.eval_every)
+    return (every > 0 and (it + 1) % every == 0) or it >= n - max(int(exp.eval_last), 1)
+
+
+def last_evals_mean(rows: list[dict], exp: DictConfig) -> dict | None:
+    """The mean of each ``eval/`` metric over the evaluations after the last
+    ``experiment.eval_last`` iterations (``None`` when it is 0), with the iterations (from 1)
+    they followed. ``rows`` are the logger's, a resumed run's earlier ones included."""
+    if int(exp.eval_last) <= 0:
+        return None
+    first = int(exp.iterations) - int(exp.eval_last)
+    tail = [
+        r
+        for r in rows
+        if r.get("charts/iteration") is not None
+        and r["charts/iteration"] >= first
+        and any(k.startswith("eval/") and r[k] is not None for k in r)
+    ]
+    keys = sorted({k for r in tail for k in r if k.startswith("eval/")})
+    mean = {
+        k.split("/", 1)[1]: float(np.nanmean([r[k] for r in tail if r.get(k) is not None]))
+        for k in keys
+    }
+    return {"iterations": [int(r["charts/iteration"]) + 1 for r in tail], "mean": mean}
+
+
 @dataclass
 class TrainResult:
     """What :func:`train` returns."""
@@ -856,7 +885,7 @@ def train(cfg: DictConfig, out_dir: str | Path | None = None) -> TrainResult:
                 if isinstance(k, str) and k.startswith("c2t"):
                     metrics[f"c2t/{k.split('/', 1)[-1]}_mean"] = float(infos[k].float().mean())
         last = it == int(exp.iterations) - 1
-        if (exp.eval_every and (it + 1) % int(exp.eval_every) == 0) or last:
+        if eval_due(exp, it):
             ev = evaluate_policy(policy, cfg, eval_seeds)
             metrics.update({f"eval/{k}": ev[k] for k in EVAL_KEYS if k in ev})
             final_eval = ev
@@ -886,6 +915,7 @@ def train(cfg: DictConfig, out_dir: str | Path | None = None) -> TrainResult:
         progress.close()
     summary = {
         "eval": final_eval,
+        "eval_last": last_evals_mean(logger.rows, exp),
         "eval_seeds": eval_seeds,
         "frames": frames,
         "wall_s": time.perf_counter() - t_start,
@@ -900,6 +930,7 @@ def train(cfg: DictConfig, out_dir: str | Path | None = None) -> TrainResult:
 RESUME_FREE_KEYS: tuple[str, ...] = (
     "experiment.iterations",
     "experiment.eval_every",
+    "experiment.eval_last",
     "experiment.eval_seeds",
     "experiment.eval_scenarios",
     "experiment.checkpoint_every",

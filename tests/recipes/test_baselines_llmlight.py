@@ -30,12 +30,15 @@ def test_two_rounds_beside_table_2_then_read_back(data_dir, tmp_path, capsys):
     cells = [c.strip() for c in row.strip("|").split("|")]
     assert cells[2] == "2"
     assert cells[3] == "0"  # the seed
-    assert cells[6] == "307.82 / 215.93 / 97.88"  # LLMLight Table 2, MPLight on Jinan 1
+    # both rounds are among the last 10: evaluated after each, as LLMTSCS tests every round
+    assert summary["eval_last"]["iterations"] == [1, 2]
+    assert cells[6] == "2"
+    assert cells[7] == "307.82 / 215.93 / 97.88"  # LLMLight Table 2, MPLight on Jinan 1
     ours = float(cells[4].split(" / ")[0])
-    assert ours == pytest.approx(summary["eval"]["llm_att"], abs=0.005)
+    assert ours == pytest.approx(summary["eval_last"]["mean"]["llm_att"], abs=0.005)
     assert cells[5] == f"{ours:.2f}"  # one seed
-    assert cells[7] == f"{100 * (ours / 307.82 - 1):+.1f} %"
-    assert cells[8] == f"{ours:.2f}"  # evaluated once, after the last round
+    assert cells[8] == f"{100 * (ours / 307.82 - 1):+.1f} %"
+    assert cells[9] == f"{summary['eval']['llm_att']:.2f}"  # the final round's
     assert len(json.loads((run / "walltime.json").read_text())) == 1
 
     # a finished run is read back, not trained again
@@ -56,7 +59,7 @@ def test_the_table_goes_between_the_readme_markers(tmp_path, monkeypatch):
     assert readme.read_text() == "no markers\n"
 
 
-def _run(dataset, algo, seed, att, best=None):
+def _run(dataset, algo, seed, att, final=None):
     published = {"llm_att": 300.0, "aql": 100.0, "awt": 50.0}
     ours = {"llm_att": att, "aql": att / 3, "awt": att / 6}
     return {
@@ -66,7 +69,8 @@ def _run(dataset, algo, seed, att, best=None):
         "seed": seed,
         "ours": ours,
         "published": published,
-        "best_round_att": (90, best if best is not None else att),
+        "last_evaluations": 10,
+        "final": {"llm_att": final if final is not None else att},
         "wall_s": 600.0 * (seed + 1),
     }
 
@@ -74,7 +78,7 @@ def _run(dataset, algo, seed, att, best=None):
 def test_seeds_are_averaged_and_the_order_judged_on_the_means():
     runs = [
         _run("hangzhou_2", "mplight", 0, 350.0),
-        _run("hangzhou_2", "mplight", 1, 340.0, best=330.0),
+        _run("hangzhou_2", "mplight", 1, 340.0, final=330.0),
         _run("hangzhou_2", "colight", 0, 354.0),
         _run("hangzhou_2", "colight", 1, 330.0),  # mean 342: better than MPLight's 345
         _run("hangzhou_2", "advanced_colight", 0, 320.0),
@@ -86,7 +90,8 @@ def test_seeds_are_averaged_and_the_order_judged_on_the_means():
     assert mp["std"]["llm_att"] == 5.0
     assert mp["att_per_seed"] == [350.0, 340.0]
     assert mp["att_off"] == pytest.approx(345.0 / 300.0 - 1.0)
-    assert mp["best_round_att_mean"] == 340.0  # (350 + 330) / 2
+    assert mp["final_att_mean"] == 340.0  # (350 + 330) / 2
+    assert mp["last_evaluations"] == [10, 10]
     assert mp["wall_s_per_run"] == 900.0
     assert rows["advanced_colight"]["std"]["llm_att"] == 0.0
     lines = baselines_llmlight.table(list(rows.values()))
@@ -94,7 +99,8 @@ def test_seeds_are_averaged_and_the_order_judged_on_the_means():
     assert cells[3] == "0,1"
     assert cells[4] == "345.00 ± 5.00 / 115.00 ± 1.67 / 57.50 ± 0.83"
     assert cells[5] == "350.00, 340.00"
-    assert cells[9] == "15"
-    assert cells[10] == "yes (best advanced_colight, worst mplight)"
+    assert cells[6] == "10, 10"
+    assert cells[10] == "15"
+    assert cells[11] == "yes (best advanced_colight, worst mplight)"
     one_seed = [c.strip() for c in lines[4].strip("|").split("|")]
     assert one_seed[4] == "320.00 / 106.67 / 53.33"  # no ± for a single seed

@@ -189,6 +189,7 @@ def test_smoke(tmp_path, algo):
     assert [r["charts/epsilon"] for r in result.history] == pytest.approx([0.8, 0.76])
     summary = json.loads((tmp_path / "eval.json").read_text())
     assert summary["eval"]["att"] > 0
+    assert summary["eval_last"] is None  # experiment.eval_last=0
 
 
 @pytest.fixture(scope="module")
@@ -270,3 +271,37 @@ def test_reward_scale_moves_the_updates(tmp_path):
     assert a.history[-1]["losses/loss"] != b.history[-1]["losses/loss"]
     env, _ = make_env(tiny_cfg("algo=presslight"), seed=0)
     assert env.observation_spec[GROUP, "observation"].shape[-1] == 5 + 3 * 12 + 12
+
+
+def test_evaluations_after_the_last_rounds_are_averaged_across_a_resume(tmp_path):
+    """``experiment.eval_last``: an evaluation after each of the last N iterations and their
+    mean in eval.json (LLMTSCS's reported figure); a resumed run counts the ones before it."""
+    over = ("algo=advanced_colight", "algo.target_lag=1", "experiment.eval_every=0")
+    last = ("experiment.iterations=3", "experiment.eval_last=2")
+    full = train(tiny_cfg(*over, *last), tmp_path / "full")
+    evaluated = [r for r in full.history if r.get("eval/att") is not None]
+    assert [r["charts/iteration"] for r in evaluated] == [1, 2]
+    summary = json.loads((tmp_path / "full" / "eval.json").read_text())["eval_last"]
+    assert summary["iterations"] == [2, 3]
+    assert summary["mean"]["att"] == pytest.approx(np.mean([r["eval/att"] for r in evaluated]))
+
+    part = tmp_path / "part"
+    train(tiny_cfg(*over, "experiment.iterations=2", "experiment.eval_last=2"), part)
+    train(tiny_cfg(*over, *last, "experiment.resume=true"), part)
+    resumed = json.loads((part / "eval.json").read_text())["eval_last"]
+    assert resumed == summary
+
+
+def test_eval_due_every_n_each_of_the_last_and_the_end():
+    from omegaconf import OmegaConf
+
+    from recipes.mappo import eval_due
+
+    def due(**exp):
+        cfg = OmegaConf.create({"iterations": 10, "eval_every": 4, "eval_last": 0, **exp})
+        return [it + 1 for it in range(10) if eval_due(cfg, it)]
+
+    assert due() == [4, 8, 10]
+    assert due(eval_last=3) == [4, 8, 9, 10]
+    assert due(eval_every=0) == [10]
+    assert due(eval_every=0, eval_last=10) == list(range(1, 11))
