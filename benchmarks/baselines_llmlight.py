@@ -4,10 +4,11 @@ Trains each ``--algos`` baseline (``recipes.dqn``) on each ``--datasets`` flow w
 protocol of the published numbers: ``env.protocol=llmlight`` (30 s decisions with a 5 s yellow
 inside, lane changing), one episode per round (LLMTSCS ``run_<model>.py``: one generator),
 ``--rounds`` rounds (LLMTSCS: 100) with the authors' hyper-parameters (``conf/algo/``), then
-reports, as LLMTSCS's pipeline does (``last_10_results``), the mean over evaluations after each
-of the last 10 rounds (``experiment.eval_last=10``; runs trained before that option have the
-ones every ``--eval-every`` rounds only, and the table counts them) of LLMLight's ATT / AQL / AWT (``llm_att``, ``aql``, ``awt``: its metric code, the same
-the rule-based rows of ``benchmarks/cityflow_agreement.py`` reproduce to the digit) beside
+reports LLMLight's ATT / AQL / AWT (``llm_att``, ``aql``, ``awt``: its metric code, the same
+the rule-based rows of ``benchmarks/cityflow_agreement.py`` reproduce to the digit) as
+LLMTSCS's pipeline does (``last_10_results``): the mean over evaluations after each of the
+last 10 rounds (``experiment.eval_last=10``; runs trained before that option have only those
+every ``--eval-every`` rounds, and the table counts them). They go beside
 ``c2t_env.oracle.LLMLIGHT_TABLE2``, the share off the published ATT, and whether the
 published order among the RL baselines (Advanced-CoLight best, MPLight worst) holds.
 
