@@ -159,6 +159,9 @@ class DQNAlgoConfig:
     eps_init: float = 0.8  # epsilon of the first iteration (EPSILON)
     eps_decay: float = 0.95  # epsilon factor per iteration (EPSILON_DECAY)
     eps_min: float = 0.2  # smallest epsilon (MIN_EPSILON)
+    # per_agent: an epsilon draw per agent; joint: one draw per env copy and step for all its
+    # agents (LLMTSCS's MPLight and CoLight family choose_action)
+    exploration: str = "per_agent"
     hidden_size: int = 20  # width of the MLP / FRAP layers (D_DENSE)
     depth: int = 2  # hidden layers of the mlp network
     # colight: neighbours attended to, the agent itself included (TOP_K_ADJACENCY)

@@ -38,8 +38,9 @@ iterations before (their ``q_network_bar`` of round ``max(r - UPDATE_Q_BAR_FREQ,
 
 Where this differs from the authors (each named in the code too):
 
-* epsilon-greedy draws per agent (TorchRL's ``EGreedyModule``); CoLight's and MPLight's code
-  draws once per step for all intersections, AttendLight's and PressLight's per intersection;
+* epsilon-greedy draws per agent (TorchRL's ``EGreedyModule``) by default; CoLight's and
+  MPLight's code draws once per step for all intersections (``algo.exploration=joint``),
+  AttendLight's and PressLight's per intersection;
 * the loss is the TD error of the taken action; Keras' MSE over the target vector also averages
   the zero errors of the other actions (a constant factor, ``1 / n_actions``, on the gradient);
 * features are scaled by the lanes' jam capacity (:mod:`c2t_env.observations`), the authors feed
@@ -437,13 +438,51 @@ def make_qnet(env, algo: DQNAlgoConfig | DictConfig):
     return TensorDictSequential(net, select)
 
 
+EXPLORATIONS = ("per_agent", "joint")
+
+
+@functools.cache
+def _joint_egreedy():
+    """TorchRL's ``EGreedyModule`` with one draw per env copy and step: with probability
+    epsilon every agent of that copy takes a random action, else every one its greedy action
+    (LLMTSCS ``models/mplight_agent.py`` and ``colight_agent.py`` ``choose_action``: one
+    ``random.random()`` for all intersections)."""
+    from torchrl.data import Composite
+    from torchrl.envs.utils import ExplorationType, exploration_type
+    from torchrl.modules import EGreedyModule
+
+    class JointEGreedyModule(EGreedyModule):
+        def forward(self, tensordict):
+            if exploration_type() not in (ExplorationType.RANDOM, None):
+                return tensordict
+            group = tensordict.get(self.action_key[:-1])
+            action = group.get(self.action_key[-1])  # [*copies, agents]
+            spec = self.spec
+            if isinstance(spec, Composite):
+                spec = spec[self.action_key]
+            explore = torch.rand(group.shape[:-1], device=self.eps.device) < self.eps
+            rand = spec.rand(action.shape[: action.ndim - spec.ndim]).to(action.device)
+            chosen = torch.where(explore[..., None].expand_as(action), rand, action)
+            group.set(self.action_key[-1], chosen)
+            return tensordict
+
+    return JointEGreedyModule
+
+
 def make_policy(qnet, env, algo: DQNAlgoConfig | DictConfig):
-    """The exploring policy: ``qnet`` then epsilon-greedy (``EGreedyModule``, per agent; its
-    epsilon is set per iteration by :func:`epsilon`)."""
+    """The exploring policy: ``qnet`` then epsilon-greedy, a draw per agent (TorchRL's
+    ``EGreedyModule``) or, with ``algo.exploration=joint``, one per env copy for all its agents
+    (:func:`_joint_egreedy`); its epsilon is set per iteration by :func:`epsilon`."""
     from tensordict.nn import TensorDictSequential
     from torchrl.modules import EGreedyModule
 
-    greedy = EGreedyModule(
+    kind = str(algo.get("exploration", "per_agent"))
+    if kind not in EXPLORATIONS:
+        raise RecipeError(
+            f"algo.exploration must be one of {', '.join(EXPLORATIONS)}, got {kind!r}"
+        )
+    module = EGreedyModule if kind == "per_agent" else _joint_egreedy()
+    greedy = module(
         spec=env.full_action_spec[GROUP, "action"],
         eps_init=float(algo.eps_init),
         eps_end=float(algo.eps_min),

@@ -305,3 +305,34 @@ def test_eval_due_every_n_each_of_the_last_and_the_end():
     assert due(eval_last=3) == [4, 8, 9, 10]
     assert due(eval_every=0) == [10]
     assert due(eval_every=0, eval_last=10) == list(range(1, 11))
+
+
+@pytest.mark.parametrize("kind", ["per_agent", "joint"])
+def test_exploration_draws_per_agent_or_once_per_copy(kind):
+    """``algo.exploration=joint``: an env copy's agents all explore or all act greedily (the
+    authors' MPLight and CoLight), ``per_agent``: each draws alone."""
+    from tensordict.nn import TensorDictModule
+    from torchrl.envs.utils import ExplorationType, set_exploration_type
+
+    from recipes.dqn import make_policy
+
+    cfg = tiny_cfg("algo=mplight", f"algo.exploration={kind}", "env.num_envs=2")
+    env, _ = make_env(cfg, seed=0, total_frames=40)
+    zeros = TensorDictModule(  # a greedy action 0 for every agent
+        lambda obs: torch.zeros(obs.shape[:-1], dtype=torch.int64),
+        in_keys=[(GROUP, "observation")],
+        out_keys=[(GROUP, "action")],
+    )
+    policy, greedy = make_policy(zeros, env, cfg.algo)
+    greedy.eps.fill_(0.5)
+    torch.manual_seed(0)
+    td = env.reset()
+    all_greedy = sum(int((policy(td)[GROUP, "action"] == 0).all(-1).sum()) for _ in range(200))
+    if kind == "joint":  # half the copies act greedily; an exploring one is all 0 w.p. 4^-12
+        assert 150 < all_greedy < 250, all_greedy
+    else:  # each of 12 agents keeps 0 with probability 5/8: (5/8)^12 = 0.4 % of copies
+        assert all_greedy < 20, all_greedy
+    with set_exploration_type(ExplorationType.DETERMINISTIC):
+        assert (policy(td)[GROUP, "action"] == 0).all()
+    with pytest.raises(RecipeError, match=r"algo\.exploration must be one of"):
+        make_policy(zeros, env, tiny_cfg("algo=mplight", "algo.exploration=nope").algo)
