@@ -96,7 +96,7 @@ def train_one(out: Path, dataset: str, algo: str, seed: int, args) -> None:
     if finished(path, args.rounds):
         print(f"{dataset} {algo} seed {seed}: done ({args.rounds} rounds), read back", flush=True)
         return
-    over = overrides(dataset, algo, args.rounds, args.eval_every, seed)
+    over = [*overrides(dataset, algo, args.rounds, args.eval_every, seed), *args.set]
     resume = (path / "checkpoint.pt").exists()
     cfg = compose_config([*over, f"experiment.resume={str(resume).lower()}"])
     print(
@@ -156,7 +156,7 @@ def collect(out: Path, dataset: str, algo: str, seed: int, args) -> dict | None:
         "wall_s": sum(wall),
         "invocations": len(wall),
         "command": "python -m recipes.dqn "
-        + " ".join(overrides(dataset, algo, args.rounds, args.eval_every, seed)),
+        + " ".join([*overrides(dataset, algo, args.rounds, args.eval_every, seed), *args.set]),
     }
 
 
@@ -259,6 +259,14 @@ def main(argv: list[str] | None = None) -> int:
     parser.add_argument(
         "--out", type=Path, default=ROOT / "outputs" / "baselines_llmlight", help="run folders"
     )
+    parser.add_argument(
+        "--set",
+        nargs="+",
+        default=[],
+        metavar="KEY=VALUE",
+        help="further recipe overrides of every run (e.g. algo.exploration=joint; give the "
+        "variant its own --out)",
+    )
     parser.add_argument("--table-only", action="store_true", help="collect finished runs only")
     parser.add_argument("--write", action="store_true", help="append to RESULTS.md and JSON")
     args = parser.parse_args(argv)
@@ -282,15 +290,13 @@ def main(argv: list[str] | None = None) -> int:
     print("\n".join(lines))
     if args.write and rows:
         seeds = ",".join(map(str, args.seeds))
-        meta = run_meta(rounds=args.rounds, seeds=seeds, datasets=args.datasets)
-        path = write_results("baselines_llmlight", {**meta, "runs": runs}, rows)
-        append_block(
-            "baselines_llmlight",
-            meta,
-            [lines],
-            note=f"LLMLight protocol, {args.rounds} rounds of one episode, seeds {seeds}",
-        )
-        readme = update_readme(lines)
+        meta = run_meta(rounds=args.rounds, seeds=seeds, datasets=args.datasets, set=args.set)
+        # a variant (--set) gets its own results file and leaves the README's table alone
+        name = "baselines_llmlight" + ("_variant" if args.set else "")
+        path = write_results(name, {**meta, "runs": runs}, rows)
+        note = f"LLMLight protocol, {args.rounds} rounds of one episode, seeds {seeds}"
+        append_block(name, meta, [lines], note=note + "".join(f", {o}" for o in args.set))
+        readme = not args.set and update_readme(lines)
         print(
             f"wrote {path}, appended to benchmarks/RESULTS.md{', README updated' if readme else ''}"
         )
