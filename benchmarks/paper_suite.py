@@ -361,7 +361,9 @@ class Runner:
         from recipes.config import compose_config
 
         overrides = self._train_overrides(scenario, seed, reward, recipe)
-        key = _digest("train", recipe, overrides, self.code_all)
+        # the progress bar changes nothing a run computes: a rerun with(out) --progress resumes
+        defining = [o for o in overrides if not o.startswith("logger.progress=")]
+        key = _digest("train", recipe, defining, self.code_all)
 
         def compute(folder: Path) -> dict:
             module = importlib.import_module(f"recipes.{recipe}")
@@ -698,7 +700,7 @@ def suite_stress(r: Runner, seeds: tuple[int, ...]) -> SuiteResult:
                 )
                 rows.append({"setting": variant, "method": label, "runs": runs, "paper": paper})
         figure = r.out / f"stress_{scenario}.png"
-        plot_series(panels, figure, f"{scenario}: stress variants ({len(seeds)} seeds)")
+        plot_series(panels, figure, f"{scenario}: stress variants ({_n_seeds(seeds)})")
         figures.append(figure)
     note = [
         "mask active: the share of (intersection, decision) pairs where the safety mask (TTC "
@@ -737,7 +739,7 @@ def suite_ablation(r: Runner, seeds: tuple[int, ...]) -> SuiteResult:
         body.append([label, *(_cell(v[k]) for k in keys)])
         rows.append({"arm": label, "runs": runs})
     figure = r.out / "ablation.png"
-    plot_bars(rows, keys[:3], figure, f"C2T ablation on {scenario} ({len(seeds)} seeds)")
+    plot_bars(rows, keys[:3], figure, f"C2T ablation on {scenario} ({_n_seeds(seeds)})")
     return SuiteResult("ablation", [_table(header, body)], rows, [figure])
 
 
@@ -782,7 +784,7 @@ def suite_curves(r: Runner, seeds: tuple[int, ...]) -> SuiteResult:
             "c2t": [r.train(scenario, s, _c2t(scorer))["history"] for s in seeds],
         }
         figure = r.out / f"curves_{scenario}.png"
-        plot_curves(curves, figure, f"{scenario}: evaluation during training ({len(seeds)} seeds)")
+        plot_curves(curves, figure, f"{scenario}: evaluation during training ({_n_seeds(seeds)})")
         figures.append(figure)
         for reward, histories in curves.items():
             points = [[h for h in hist if h.get("eval/att") is not None] for hist in histories]
@@ -813,6 +815,10 @@ SUITE_FUNCS = {
 
 
 # ----------------------------------------------------------------------------- figures
+def _n_seeds(seeds: tuple[int, ...]) -> str:
+    return f"{len(seeds)} seed{'s' if len(seeds) != 1 else ''}"
+
+
 def plot_bars(rows: list[dict], keys: tuple[str, ...], path: Path, title: str) -> None:
     """One panel per metric, a bar per arm with the std over seeds as its error bar."""
     import matplotlib
@@ -844,6 +850,7 @@ def plot_curves(curves: dict[str, list[list[dict]]], path: Path, title: str) -> 
 
     matplotlib.use("Agg")
     import matplotlib.pyplot as plt
+    import matplotlib.ticker
     import numpy as np
 
     fig, axes = plt.subplots(1, 2, figsize=(10, 3.6))
@@ -861,7 +868,8 @@ def plot_curves(curves: dict[str, list[list[dict]]], path: Path, title: str) -> 
             values = np.array([[y for _, y in s[:n]] for s in series], dtype=float)
             ax.plot(frames, values.mean(axis=0), marker="o", ms=3, label=f"MAPPO {reward}")
             ax.fill_between(frames, values.min(axis=0), values.max(axis=0), alpha=0.2)
-        ax.set_xlabel("frames")
+        ax.set_xlabel("frames (thousands)")
+        ax.xaxis.set_major_formatter(matplotlib.ticker.FuncFormatter(lambda x, _: f"{x / 1e3:g}"))
         ax.set_ylabel(label)
         ax.grid(alpha=0.3)
         ax.legend(fontsize=8)
@@ -1002,10 +1010,11 @@ def run_suites(
             note = f"paper_suite --suite {name} --budget {budget}, seeds {list(seeds)}"
             append_block(f"paper_suite {name}", meta, tables, note)
             if budget == "paper":
+                spent = sum(x.seconds for x in runs)  # cached runs count their first time
                 caption = (
                     f"*{meta['date'][:10]}, commit {meta['commit']}, budget {budget}, seeds "
-                    f"{', '.join(map(str, seeds))}, {wall / 60:.0f} min on {meta['cpus']} cores "
-                    "(wall time of every run: `benchmarks/RESULTS.md`).*"
+                    f"{', '.join(map(str, seeds))}; its runs took {spent / 60:.0f} min of wall "
+                    f"time on {meta['cpus']} cores (each run's: `benchmarks/RESULTS.md`).*"
                 )
                 update_readme(result, caption)
         results[name] = result

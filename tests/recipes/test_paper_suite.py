@@ -88,8 +88,13 @@ def test_every_suite_writes_its_tables_and_figures(quick):
 
 def test_a_rerun_takes_every_run_from_the_cache(quick):
     out, first = quick
-    again = paper_suite.run_suites(
-        ["main", "ablation"], budget="quick", out=out, write=False, log=lambda m: None
+    again = paper_suite.run_suites(  # with progress bars: they do not define a run
+        ["main", "ablation"],
+        budget="quick",
+        out=out,
+        write=False,
+        log=lambda m: None,
+        progress=True,
     )
     assert again["main"].tables == first["main"].tables
     assert again["ablation"].tables == first["ablation"].tables
