@@ -8,6 +8,7 @@ import math
 import os
 import platform
 import subprocess
+import sys
 from pathlib import Path
 from typing import Any
 
@@ -66,3 +67,16 @@ def append_block(name: str, meta: dict[str, Any], tables: list[list[str]], note:
     body = "\n\n".join("\n".join(t) for t in tables)
     with open(HERE / "RESULTS.md", "a") as fh:
         fh.write(title + "\n" + body + "\n")
+
+
+def replace_section(path: Path, begin: str, end: str, body: str) -> bool:
+    """Replace what lies between the ``begin`` and ``end`` marker lines of ``path`` with
+    ``body``. Returns False, and leaves the file alone, when the markers are missing (a section
+    is added by hand, where it belongs)."""
+    text = path.read_text()
+    start, stop = text.find(begin), text.find(end)
+    if start < 0 or stop < start:
+        print(f"{path.name} has no {begin} ... {end} section; not updated", file=sys.stderr)
+        return False
+    path.write_text(text[:start] + begin + "\n" + body + "\n" + end + text[stop + len(end) :])
+    return True

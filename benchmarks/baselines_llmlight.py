@@ -44,7 +44,7 @@ import time
 import warnings
 from pathlib import Path
 
-from _common import append_block, run_meta, write_results
+from _common import append_block, replace_section, run_meta, write_results
 
 ROOT = Path(__file__).resolve().parents[1]
 README = ROOT / "README.md"
@@ -235,14 +235,7 @@ def table(rows: list[dict]) -> list[str]:
 
 def update_readme(lines: list[str]) -> bool:
     """The table between the README's markers; False (and the README left alone) without them."""
-    text = README.read_text()
-    start, end = text.find(BEGIN), text.find(END)
-    if start < 0 or end < start:
-        print(f"README has no {BEGIN} ... {END} section; not updated", file=sys.stderr)
-        return False
-    body = BEGIN + "\n" + "\n".join(lines) + "\n" + END
-    README.write_text(text[:start] + body + text[end + len(END) :])
-    return True
+    return replace_section(README, BEGIN, END, "\n".join(lines))
 
 
 def main(argv: list[str] | None = None) -> int:

@@ -65,7 +65,7 @@ from dataclasses import asdict, dataclass, field, replace
 from pathlib import Path
 from typing import Any
 
-from _common import HERE, append_block, mean_std, run_meta, write_results
+from _common import HERE, append_block, mean_std, replace_section, run_meta, write_results
 
 ROOT = HERE.parent
 SUITES = ("main", "scale", "transfer", "stress", "ablation", "captions", "curves")
@@ -927,22 +927,17 @@ def update_readme(result: SuiteResult, caption: str, readme: Path | None = None)
     there. Returns False, leaving the README alone, when it has no such markers (a missing
     section is added by hand, where it belongs)."""
     readme = README if readme is None else readme
-    begin, end = readme_markers(result.name)
-    text = readme.read_text()
-    start, stop = text.find(begin), text.find(end)
-    if start < 0 or stop < start:
-        print(f"{readme.name} has no {begin} ... {end} section; not updated", file=sys.stderr)
-        return False
-    parts = [caption, *("\n".join(t) for t in result.tables)]
     figures = readme.parent / FIGURES.relative_to(ROOT)
-    for fig in result.figures:
-        if fig.exists():
-            figures.mkdir(parents=True, exist_ok=True)
-            (figures / fig.name).write_bytes(fig.read_bytes())
-            rel = (figures / fig.name).relative_to(readme.parent).as_posix()
-            parts.append(f"![{fig.stem}]({rel})")
-    body = begin + "\n" + "\n\n".join(parts) + "\n" + end
-    readme.write_text(text[:start] + body + text[stop + len(end) :])
+    shown = [fig for fig in result.figures if fig.exists()]
+    parts = [caption, *("\n".join(t) for t in result.tables)]
+    parts += [
+        f"![{f.stem}]({(figures / f.name).relative_to(readme.parent).as_posix()})" for f in shown
+    ]
+    if not replace_section(readme, *readme_markers(result.name), "\n\n".join(parts)):
+        return False
+    for fig in shown:
+        figures.mkdir(parents=True, exist_ok=True)
+        (figures / fig.name).write_bytes(fig.read_bytes())
     return True
 
 
