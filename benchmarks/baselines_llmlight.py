@@ -35,7 +35,6 @@ Usage::
 from __future__ import annotations
 
 import argparse
-import csv
 import json
 import math
 import statistics
@@ -65,18 +64,20 @@ def run_dir(out: Path, dataset: str, algo: str, seed: int) -> Path:
 LAST = 10
 
 
-def overrides(dataset: str, algo: str, rounds: int, eval_every: int, seed: int) -> list[str]:
-    """The recipe overrides of one run (also what ``python -m recipes.dqn`` takes)."""
+def overrides(dataset: str, algo: str, seed: int, args) -> list[str]:
+    """The recipe overrides of one run, ``--set`` last (also what ``python -m recipes.dqn``
+    takes)."""
     return [
         f"algo={algo}",
         f"env={dataset}",
         "env.protocol=llmlight",
         "env.num_envs=1",  # LLMTSCS: one generator, one episode per round
-        f"experiment.iterations={rounds}",
-        f"experiment.eval_every={eval_every}",
+        f"experiment.iterations={args.rounds}",
+        f"experiment.eval_every={args.eval_every}",
         f"experiment.eval_last={LAST}",  # an evaluation after each of the last 10 rounds
         "experiment.checkpoint_every=5",
         f"experiment.seed={seed}",
+        *args.set,
     ]
 
 
@@ -96,7 +97,7 @@ def train_one(out: Path, dataset: str, algo: str, seed: int, args) -> None:
     if finished(path, args.rounds):
         print(f"{dataset} {algo} seed {seed}: done ({args.rounds} rounds), read back", flush=True)
         return
-    over = [*overrides(dataset, algo, args.rounds, args.eval_every, seed), *args.set]
+    over = overrides(dataset, algo, seed, args)
     resume = (path / "checkpoint.pt").exists()
     cfg = compose_config([*over, f"experiment.resume={str(resume).lower()}"])
     print(
@@ -123,23 +124,26 @@ def finished(path: Path, rounds: int) -> bool:
 def collect(out: Path, dataset: str, algo: str, seed: int, args) -> dict | None:
     """A finished run's final metrics, wall time, curve of LLMLight's ATT, and the published
     numbers; ``None`` when the run has not finished."""
+    from omegaconf import OmegaConf
+
     from c2t_env.oracle import LLMLIGHT_TABLE2
+    from recipes.mappo import last_evals_mean, read_metrics
 
     path = run_dir(out, dataset, algo, seed)
     if not finished(path, args.rounds):
         return None
     summary = json.loads((path / "eval.json").read_text())
-    curve, tail = [], []
-    with open(path / "metrics.csv", newline="") as fh:
-        for row in csv.DictReader(fh):
-            if row.get("eval/llm_att"):
-                done = int(float(row["charts/iteration"])) + 1
-                curve.append((done, float(row["eval/llm_att"])))
-                if done > args.rounds - LAST:
-                    tail.append({k: float(row[f"eval/{k}"]) for k in METRICS})
+    rows = read_metrics(path / "metrics.csv")
+    curve = [
+        (int(r["charts/iteration"]) + 1, float(r["eval/llm_att"]))
+        for r in rows
+        if r.get("eval/llm_att") is not None
+    ]
+    # from the logged rows, not eval.json: runs trained before eval_last have none there
+    last = last_evals_mean(rows, OmegaConf.create({"iterations": args.rounds, "eval_last": LAST}))
     published = LLMLIGHT_TABLE2.get((dataset, algo))
     wall = walltimes(path)
-    ours = {k: statistics.fmean(t[k] for t in tail) for k in METRICS}
+    ours = {k: last["mean"][k] for k in METRICS}
     return {
         "dataset": dataset,
         "algo": algo,
@@ -147,7 +151,7 @@ def collect(out: Path, dataset: str, algo: str, seed: int, args) -> dict | None:
         "seed": seed,
         "frames": summary["frames"],
         "ours": ours,  # the mean over the evaluations after the last LAST rounds
-        "last_evaluations": len(tail),
+        "last_evaluations": len(last["iterations"]),
         "final": {k: float(summary["eval"][k]) for k in METRICS},
         "published": dict(zip(METRICS, published, strict=True)) if published else None,
         "att_off": ours["llm_att"] / published[0] - 1.0 if published else math.nan,
@@ -155,8 +159,7 @@ def collect(out: Path, dataset: str, algo: str, seed: int, args) -> dict | None:
         "curve": curve,
         "wall_s": sum(wall),
         "invocations": len(wall),
-        "command": "python -m recipes.dqn "
-        + " ".join([*overrides(dataset, algo, args.rounds, args.eval_every, seed), *args.set]),
+        "command": "python -m recipes.dqn " + " ".join(overrides(dataset, algo, seed, args)),
     }
 
 

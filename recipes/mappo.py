@@ -559,6 +559,12 @@ def _number(text: str) -> float | int | None:
     return int(value) if value.is_integer() and "." not in text and "e" not in text else value
 
 
+def read_metrics(path: Path) -> list[dict]:
+    """The rows of a run's ``metrics.csv``, each cell the number it was logged as (empty: None)."""
+    with open(path, newline="") as fh:
+        return [{k: _number(v) for k, v in row.items()} for row in csv.DictReader(fh)]
+
+
 class MetricLogger:
     """``csv``: one row per logged step in ``metrics.csv``; ``tensorboard``: event files."""
 
@@ -579,8 +585,7 @@ class MetricLogger:
             raise RecipeError(f"logger.name must be 'csv' or 'tensorboard', got {name!r}")
         self._csv = out_dir / "metrics.csv"
         if resume and self._csv.exists():
-            with open(self._csv) as fh:
-                self._rows = [{k: _number(v) for k, v in row.items()} for row in csv.DictReader(fh)]
+            self._rows = read_metrics(self._csv)
 
     def keep_until(self, frames: int) -> None:
         """Forget rows logged after ``frames`` (a run killed between logging an iteration and
