@@ -349,7 +349,6 @@ class Runner:
             f"experiment.eval_every={every}",
             f"experiment.eval_seeds=[{','.join(str(s) for s in b.eval_seeds)}]",
             f"experiment.checkpoint_every={max(1, iterations // 4)}",
-            f"logger.progress={str(self.progress).lower()}",
             *b.extra,
             *per_recipe,
             *reward,
@@ -361,15 +360,17 @@ class Runner:
         from recipes.config import compose_config
 
         overrides = self._train_overrides(scenario, seed, reward, recipe)
-        # the progress bar changes nothing a run computes: a rerun with(out) --progress resumes
-        defining = [o for o in overrides if not o.startswith("logger.progress=")]
-        key = _digest("train", recipe, defining, self.code_all)
+        key = _digest("train", recipe, overrides, self.code_all)
+
+        progress = str(self.progress).lower()
 
         def compute(folder: Path) -> dict:
             module = importlib.import_module(f"recipes.{recipe}")
             resume = (folder / "checkpoint.pt").exists()
-            cfg = compose_config([*overrides, f"experiment.resume={str(resume).lower()}"])
-            result = module.train(cfg, folder)
+            # how it runs, not what it computes: neither is in the key (a rerun with(out)
+            # --progress resumes)
+            how = [f"experiment.resume={str(resume).lower()}", f"logger.progress={progress}"]
+            result = module.train(compose_config([*overrides, *how]), folder)
             return {
                 "overrides": overrides,
                 "command": f"python -m recipes.{recipe} " + " ".join(overrides),
