@@ -476,7 +476,7 @@ def make_policy(qnet, env, algo: DQNAlgoConfig | DictConfig):
     from tensordict.nn import TensorDictSequential
     from torchrl.modules import EGreedyModule
 
-    kind = str(algo.get("exploration", "per_agent"))
+    kind = str(algo.exploration)
     if kind not in EXPLORATIONS:
         raise RecipeError(
             f"algo.exploration must be one of {', '.join(EXPLORATIONS)}, got {kind!r}"
