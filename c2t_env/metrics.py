@@ -91,6 +91,7 @@ RECORD_DTYPE = np.dtype(
         ("incoming", np.float64),  # vehicles on all incoming lanes now
         ("outgoing", np.float64),  # vehicles on all outgoing lanes now
         ("waiting_time", np.float64),  # sum of current waiting times on incoming lanes now (s)
+        ("outgoing_queue", np.float64),  # stopped vehicles on all outgoing lanes now
     ]
 )
 
@@ -290,6 +291,9 @@ def intersection_records_batch(
     rec["incoming"] = rec["vehicles"].sum(axis=-1)
     rec["outgoing"] = _per_signal(counts[:, layout.outgoing_lanes], layout.outgoing_signal, n_sig)
     rec["waiting_time"] = _per_signal(wait[:, layout.incoming_lanes], layout.incoming_signal, n_sig)
+    rec["outgoing_queue"] = _per_signal(
+        stopped[:, layout.outgoing_lanes], layout.outgoing_signal, n_sig
+    )
     iv = np.stack([dy.signal_interval for dy in states])
     present = iv[..., I_VEHICLE_STEPS] / np.maximum(iv[..., I_STEPS], 1.0)
     rec["delay"] = np.where(present > 0, iv[..., I_DELAY] / np.maximum(present, 1e-12), 0.0)

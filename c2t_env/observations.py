@@ -27,6 +27,10 @@ network reads (:class:`MovementObservation`: ``phase_slots``; ``lane_segments``:
 * ``movement_pressure`` (MPLight, Chen et al. 2020): the phase one-hot and changing flag, then
   per movement its pressure (vehicles per incoming lane minus per outgoing lane, each by jam
   capacity).
+* ``movement_pressure_counts``: MPLight's state as LLMTSCS computes it
+  (``traffic_movement_pressure_num``): the phase part, then per movement the vehicles on its
+  incoming lanes minus all the vehicles on its outgoing lanes, raw counts, neither per lane nor
+  scaled (bounded by the movements' jam capacities instead of :data:`OBS_BOUND`).
 * ``efficient_pressure`` (Efficient-CoLight, Wu et al. 2021): the phase part, then per movement
   its efficient pressure (waiting vehicles per incoming lane minus per outgoing lane, by capacity).
 * ``advanced_state`` (Advanced-CoLight, Zhang et al. 2022): the phase part, then per movement
@@ -74,6 +78,8 @@ class Observation:
     """
 
     name = "observation"
+    #: The bound of every value (the ``Box``'s ``high``, minus it its ``low``).
+    bound = OBS_BOUND
 
     def __init__(self, engine: Engine, layout: SignalLayout) -> None:
         self.engine = engine
@@ -87,7 +93,7 @@ class Observation:
 
     def space(self) -> spaces.Box:
         """The ``Box`` every agent's observation lies in."""
-        return spaces.Box(-OBS_BOUND, OBS_BOUND, shape=(self.dim,), dtype=np.float32)
+        return spaces.Box(-self.bound, self.bound, shape=(self.dim,), dtype=np.float32)
 
     def __call__(self, engine: Engine) -> np.ndarray:
         """Observations of all agents now, ``float32[n_agents, dim]``."""
@@ -310,7 +316,7 @@ class MovementObservation(PressureQueue):
         per_agent = feats[:, self._movement] * self._mask[..., None]
         b, n = per_agent.shape[:2]
         out = np.concatenate([self._phase_part(engines), per_agent.reshape(b, n, -1)], axis=-1)
-        return np.clip(out, -OBS_BOUND, OBS_BOUND).astype(np.float32)
+        return np.clip(out, -self.bound, self.bound).astype(np.float32)
 
 
 class MovementPressure(MovementObservation):
@@ -321,6 +327,35 @@ class MovementPressure(MovementObservation):
     def movement_values(self, engines: Sequence[Engine]) -> list[np.ndarray]:
         incoming, _, outgoing = self.movement_counts(engines)
         return [incoming / self._in_scale - outgoing / self._out_scale]
+
+
+class MovementPressureCounts(MovementObservation):
+    """MPLight's state as its authors' code feeds it: the phase part and per movement the raw
+    count on its incoming lanes minus the raw count on its outgoing lanes (LLMTSCS
+    ``_get_traffic_movement_pressure_general`` over ``lane_num_vehicle``: one incoming lane per
+    movement there, minus the sum over the three lanes of the road it enters).
+
+    The values are vehicle counts, bounded by the most vehicles the lanes of any movement hold
+    (their jam capacity, length / :data:`JAM_SPACING`, summed over both sides, doubled).
+    """
+
+    name = "movement_pressure_counts"
+
+    def __init__(self, engine: Engine, layout: SignalLayout) -> None:
+        super().__init__(engine, layout)
+        capacity = np.maximum(engine.network.lane_length / JAM_SPACING, 1.0)
+        held = segment_sums(
+            capacity[layout.roadlink_in_lanes][None], layout.roadlink_in_offsets
+        ) + segment_sums(capacity[layout.roadlink_out_lanes][None], layout.roadlink_out_offsets)
+        self.bound = float(max(OBS_BOUND, 2.0 * np.ceil(held.max(initial=0.0))))
+
+    def movement_values(self, engines: Sequence[Engine]) -> list[np.ndarray]:
+        layout = self.layout
+        n_lanes = engines[0].network.n_lanes
+        counts = np.stack([e.state.ring_count[:n_lanes] for e in engines]).astype(np.float64)
+        incoming = segment_sums(counts[:, layout.roadlink_in_lanes], layout.roadlink_in_offsets)
+        outgoing = segment_sums(counts[:, layout.roadlink_out_lanes], layout.roadlink_out_offsets)
+        return [incoming - outgoing]
 
 
 class EfficientPressure(MovementObservation):
@@ -441,6 +476,7 @@ OBSERVATIONS: dict[str, type[Observation]] = {
     LaneCounts.name: LaneCounts,
     PhasePressure.name: PhasePressure,
     MovementPressure.name: MovementPressure,
+    MovementPressureCounts.name: MovementPressureCounts,
     EfficientPressure.name: EfficientPressure,
     AdvancedState.name: AdvancedState,
     LaneSegments.name: LaneSegments,

@@ -8,6 +8,9 @@ TTC, harsh brakes) cover the time between the two. It must not change its inputs
 * ``pressure``: the paper's eq. 1, minus the sum over approaches of incoming minus outgoing
   vehicles: ``-(incoming - outgoing)`` at the current decision point.
 * ``queue``: minus the stopped vehicles on the incoming lanes.
+* ``queue_pressure``: minus the absolute difference between the stopped vehicles on the incoming
+  and on the outgoing lanes: the ``pressure`` reward of LLMTSCS's MPLight and PressLight
+  (``Intersection.get_reward`` in usail-hkust/LLMTSCS ``utils/cityflow_env.py``).
 * ``waiting``: minus the summed current waiting time (s) of the stopped vehicles on the incoming
   lanes, in minutes.
 * ``delay``: minus the average delay (s) per vehicle present over the interval.
@@ -39,6 +42,11 @@ def queue_reward(prev: np.ndarray, curr: np.ndarray) -> np.ndarray:
     return -curr["queue"].sum(axis=1).astype(np.float64)
 
 
+def queue_pressure_reward(prev: np.ndarray, curr: np.ndarray) -> np.ndarray:
+    """Minus ``|stopped on the incoming lanes - stopped on the outgoing lanes|``."""
+    return -np.abs(curr["queue"].sum(axis=1) - curr["outgoing_queue"]).astype(np.float64)
+
+
 def waiting_reward(prev: np.ndarray, curr: np.ndarray) -> np.ndarray:
     """Minus the summed current waiting time on the incoming lanes, in minutes."""
     return -curr["waiting_time"].astype(np.float64) / 60.0
@@ -59,6 +67,7 @@ def pressure_delay_reward(
 REWARDS: dict[str, Callable[..., np.ndarray]] = {
     "pressure": pressure_reward,
     "queue": queue_reward,
+    "queue_pressure": queue_pressure_reward,
     "waiting": waiting_reward,
     "delay": delay_reward,
     "pressure_delay": pressure_delay_reward,
