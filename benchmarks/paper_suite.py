@@ -327,8 +327,10 @@ class Runner:
             log=lambda msg: None,
         )
         label = f"{scenario} {options or 'default'} ({stages.scorer_path.parent.name})"
-        # stages 1-3 are cached by the pipeline itself: their first computation is shown
-        self.runs.append(RunLog("scorer", label, sum(stages.timings.values()), False))
+        # stages 1-3 are cached by the pipeline itself: their first computation's time is shown,
+        # "from the cache" when this call computed none of them
+        cached = not stages.computed
+        self.runs.append(RunLog("scorer", label, sum(stages.timings.values()), cached))
         return stages
 
     def _train_overrides(

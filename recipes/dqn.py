@@ -44,7 +44,13 @@ Where this differs from the authors (each named in the code too):
 * the loss is the TD error of the taken action; Keras' MSE over the target vector also averages
   the zero errors of the other actions (a constant factor, ``1 / n_actions``, on the gradient);
 * features are scaled by the lanes' jam capacity (:mod:`c2t_env.observations`), the authors feed
-  raw vehicle counts;
+  raw vehicle counts; for MPLight, ``algo.observation=movement_pressure_counts`` is their state
+  as their code computes it (the incoming lane's count minus the sum over the outgoing road's
+  lanes, where ``movement_pressure`` takes per-lane means of both sides);
+* MPLight's, PressLight's and AttendLight's ``pressure`` reward is the paper's eq. 1 (minus the
+  vehicles on the incoming lanes less those on the outgoing lanes); LLMTSCS's ``pressure``
+  reward is minus ``|stopped on the incoming lanes - stopped on the outgoing lanes|``
+  (``algo.env_reward=queue_pressure``);
 * ``attendlight`` learns by DQN, as LLMTSCS's ``AttendLightAgent`` does (and so the published
   AttendLight numbers of LLMLight); the paper trains the same network as a policy with
   REINFORCE and a baseline, which this recipe does not implement.

@@ -114,6 +114,7 @@ class ScorerStages:
     metrics: dict  # the scorer's fit metrics
     judge_model_id: str
     timings: dict[str, float]  # seconds of each stage (as first computed)
+    computed: tuple[str, ...] = ()  # the stages this call computed (the others: from the cache)
     buffer_path: Path | None = None  # stage 1's records (``buffer.npz``)
     labels_path: Path | None = None  # stage 2's decisive labels (``labels.npz``)
 
@@ -155,6 +156,7 @@ def scorer_stages(
     cache.mkdir(parents=True, exist_ok=True)
     version = c2t_version()
     timings: dict[str, float] = {}
+    computed: list[str] = []
 
     # 1. collect ---------------------------------------------------------------------------
     st_collect = Stage(
@@ -163,6 +165,7 @@ def scorer_stages(
         _digest("collect", scenario, asdict(budget), seed, version, RECORD_INSTANT),
     )
     if not st_collect.done:
+        computed.append("collect")
         t = time.perf_counter()
         folder = st_collect.start()
         log(f"[1/5] collecting records on {scenario}: {', '.join(budget.collect_controllers)}")
@@ -206,6 +209,7 @@ def scorer_stages(
         ),
     )
     if not st_label.done:
+        computed.append("label")
         t = time.perf_counter()
         folder = st_label.start()
         log(f"[2/5] labelling {budget.n_pairs} caption pairs with the {judge} judge ({prompt})")
@@ -247,6 +251,7 @@ def scorer_stages(
         raise PipelineError(f"scorer_options: {exc}") from None
     st_scorer = Stage(cache, "scorer", _digest(st_label.key, scorer_cfg.to_dict()))
     if not st_scorer.done:
+        computed.append("scorer")
         t = time.perf_counter()
         folder = st_scorer.start()
         log(f"[3/5] fitting the Bradley-Terry scorer on {len(labels.a_idx)} decisive labels")
@@ -266,6 +271,7 @@ def scorer_stages(
         metrics=st_scorer.info()["metrics"],
         judge_model_id=the_judge.model_id,
         timings=timings,
+        computed=tuple(computed),
         buffer_path=st_collect.dir / "buffer.npz",
         labels_path=st_label.dir / "labels.npz",
     )

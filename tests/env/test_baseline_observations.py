@@ -41,6 +41,48 @@ def test_movement_pressure_is_pressure_queues_pressure_column():
     assert np.abs(obs[:, head:]).sum() > 0
 
 
+def test_movement_pressure_counts_are_raw_counts_in_minus_out():
+    env, obs = _stepped("movement_pressure_counts", steps=8)
+    fn, engine = env._vec.observation, env.engine
+    head = fn.max_phases + 1
+    layout, counts = fn.layout, engine.lane_vehicle_counts()
+    net = engine.network
+    for s in range(engine.n_signals):
+        lo = net.intersection_roadlink_offsets[engine.signal_intersections[s]]
+        for m in range(int(fn._mask[s].sum())):
+            rl = lo + m
+            a, b = layout.roadlink_in_offsets[rl], layout.roadlink_in_offsets[rl + 1]
+            c, d = layout.roadlink_out_offsets[rl], layout.roadlink_out_offsets[rl + 1]
+            # every lane of the road the movement enters (LLMTSCS sums them, does not average)
+            end_road = net.roadlink_end_road[rl]
+            assert sorted(layout.roadlink_out_lanes[c:d].tolist()) == list(
+                range(net.road_lane_offsets[end_road], net.road_lane_offsets[end_road + 1])
+            )
+            want = counts[layout.roadlink_in_lanes[a:b]].sum()
+            want -= counts[layout.roadlink_out_lanes[c:d]].sum()
+            assert obs[s, head + m] == want
+    assert np.abs(obs[:, head:]).max() > 1.0  # counts, not the scaled pressure
+    space = env.observation_space(env.possible_agents[0])
+    assert space.high[0] == fn.bound > 10.0 and np.all(np.abs(obs) <= fn.bound)
+    # the same phase structure as movement_pressure (FRAP reads either)
+    plain, _ = _stepped("movement_pressure", steps=1)
+    np.testing.assert_array_equal(fn.phase_slots, plain._vec.observation.phase_slots)
+
+
+def test_queue_pressure_reward_is_minus_the_absolute_queue_difference():
+    env = c2t_env.parallel_env(
+        "grid_3x4", decision="fixed", reward="queue_pressure", horizon=600, delta_time=30
+    )
+    env.reset(seed=2)
+    for k in range(6):
+        _, rewards, *_ = env.step({a: k % 4 for a in env.agents})
+    rec = env.records()
+    want = -np.abs(rec["queue"].sum(axis=1) - rec["outgoing_queue"])
+    got = np.array([rewards[a] for a in env.possible_agents])
+    np.testing.assert_array_equal(got, want)
+    assert (got < 0).any()
+
+
 def test_advanced_state_counts_running_vehicles_near_the_stop_line():
     env, obs = _stepped("advanced_state", steps=8)
     fn, engine = env._vec.observation, env.engine

@@ -293,6 +293,16 @@ def test_intersection_records_by_hand(followed):
     assert queue.sum() > 0
     assert np.array_equal(rec["queue"], queue)
     assert np.array_equal(rec["vehicles"], vehicles)
+    # stopped vehicles on the lanes of the roads that leave each signal
+    out_queue = np.zeros(engine.n_signals)
+    for road in range(net.n_roads):
+        s = sig_of.get(int(net.road_start[road]))
+        if s is None:
+            continue
+        for lane in range(net.road_lane_offsets[road], net.road_lane_offsets[road + 1]):
+            out_queue[s] += int(np.count_nonzero(dy.veh_speed[ring_vehicles(engine, lane)] < 0.1))
+    assert out_queue.sum() > 0
+    assert np.array_equal(rec["outgoing_queue"], out_queue)
     # vehicles that left a lane of the signal's approaches in the 30 s since begin_interval
     assert hand["crossings"].sum() > 20
     assert np.array_equal(rec["throughput"], hand["crossings"])

@@ -99,8 +99,8 @@ def test_a_rerun_takes_every_run_from_the_cache(quick):
     assert again["main"].tables == first["main"].tables
     assert again["ablation"].tables == first["ablation"].tables
     data = json.loads((out / "ablation.json").read_text())
-    ran = [r for r in data["runs"] if r["kind"] != "scorer"]
-    assert ran and all(r["cached"] for r in ran)
+    kinds = {r["kind"] for r in data["runs"]}
+    assert {"scorer", "train"} <= kinds and all(r["cached"] for r in data["runs"])
 
 
 def test_bad_suite_and_budget_are_named():

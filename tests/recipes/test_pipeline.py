@@ -12,7 +12,7 @@ from tiny_config import tiny_cfg
 
 from recipes.config import compose_config
 from recipes.mappo import train
-from recipes.pipeline import BUDGETS, PipelineError, run_pipeline
+from recipes.pipeline import BUDGETS, PipelineError, run_pipeline, scorer_stages
 
 
 @pytest.fixture(scope="module")
@@ -52,6 +52,19 @@ def test_rerun_is_served_from_the_cache(pipeline_run):
     again = run_pipeline(out, budget="tiny", progress=False, log=logs.append)
     assert sum("cached" in line for line in logs) == 6
     assert again["table"] == first["table"]
+    stages = scorer_stages(out, budget="tiny", progress=False, log=lambda _: None)
+    assert stages.computed == ()  # all three from the cache
+
+
+def test_scorer_stages_say_which_stages_they_computed(pipeline_run, tmp_path):
+    out, _, _ = pipeline_run
+    # another scorer over the cached records and labels: only stage 3 runs
+    stages = scorer_stages(
+        out, budget="tiny", progress=False, log=lambda _: None, scorer_options={"lr": 3e-4}
+    )
+    assert stages.computed == ("scorer",)
+    fresh = scorer_stages(tmp_path, budget="tiny", progress=False, log=lambda _: None)
+    assert fresh.computed == ("collect", "label", "scorer")
 
 
 def test_bad_budget_is_a_clear_error(tmp_path):
