@@ -11,6 +11,9 @@ last 10 rounds (``experiment.eval_last=10``; runs trained before that option hav
 every ``--eval-every`` rounds, and the table counts them). They go beside
 ``c2t_env.oracle.LLMLIGHT_TABLE2``, the share off the published ATT, and whether the
 published order among the RL baselines (Advanced-CoLight best, MPLight worst) holds.
+``--algos mplight_llmtscs`` is MPLight with its authors' code's state and reward (raw counts,
+``conf/algo/mplight_llmtscs.yaml``), compared with the published MPLight row; beside ``mplight``
+the order is judged for each of the two.
 
 Every run checkpoints every 5 rounds under ``--out`` and resumes where it stopped when started
 again (a killed run loses at most 5 rounds); finished runs are read back, not rerun. Each run
@@ -28,6 +31,7 @@ Usage::
 
     python benchmarks/baselines_llmlight.py --datasets jinan_1 --algos mplight advanced_colight
     python benchmarks/baselines_llmlight.py --datasets hangzhou_2 --seeds 1 2
+    python benchmarks/baselines_llmlight.py --datasets hangzhou_2 --algos mplight_llmtscs
     python benchmarks/baselines_llmlight.py --datasets jinan_1 hangzhou_2 --seeds 0 1 2 \\
         --table-only --write
 """
@@ -51,6 +55,9 @@ BEGIN, END = "<!-- baselines-llmlight:start -->", "<!-- baselines-llmlight:end -
 DATASETS = ("jinan_1", "jinan_2", "jinan_3", "hangzhou_1", "hangzhou_2")
 #: The RL baselines of LLMLight's Table 2, in its order (worst to best published ATT).
 ALGOS = ("mplight", "colight", "advanced_colight")
+#: Other flavours of a Table 2 baseline: algo -> the published row it is compared with.
+#: ``mplight_llmtscs`` is MPLight with the state and reward of the authors' code.
+PUBLISHED_AS = {"mplight_llmtscs": "mplight"}
 METRICS = ("llm_att", "aql", "awt")
 
 
@@ -141,7 +148,7 @@ def collect(out: Path, dataset: str, algo: str, seed: int, args) -> dict | None:
     ]
     # from the logged rows, not eval.json: runs trained before eval_last have none there
     last = last_evals_mean(rows, OmegaConf.create({"iterations": args.rounds, "eval_last": LAST}))
-    published = LLMLIGHT_TABLE2.get((dataset, algo))
+    published = LLMLIGHT_TABLE2.get((dataset, PUBLISHED_AS.get(algo, algo)))
     wall = walltimes(path)
     ours = {k: last["mean"][k] for k in METRICS}
     return {
@@ -197,13 +204,22 @@ def aggregate(runs: list[dict]) -> list[dict]:
 
 
 def order_holds(rows: list[dict], dataset: str) -> str:
-    """Whether this dataset's rows rank Advanced-CoLight best and MPLight worst by (mean) ATT."""
+    """Whether this dataset's rows rank Advanced-CoLight best and MPLight worst by (mean) ATT;
+    with several MPLight flavours (:data:`PUBLISHED_AS`), judged for each with the others left
+    out, the verdicts joined by "; "."""
     att = {r["algo"]: r["ours"]["llm_att"] for r in rows if r["dataset"] == dataset}
-    if not {"mplight", "advanced_colight"} <= att.keys() or len(att) < 2:
+    mplights = [a for a in att if PUBLISHED_AS.get(a, a) == "mplight"]
+    if not mplights or "advanced_colight" not in att or len(att) < 2:
         return "-"
-    best, worst = min(att, key=att.get), max(att, key=att.get)
-    ok = best == "advanced_colight" and worst == "mplight"
-    return f"{'yes' if ok else 'no'} (best {best}, worst {worst})"
+    verdicts = []
+    for mp in mplights:
+        pool = {a: v for a, v in att.items() if a == mp or a not in mplights}
+        best, worst = min(pool, key=pool.get), max(pool, key=pool.get)
+        ok = best == "advanced_colight" and worst == mp
+        verdicts.append(f"{'yes' if ok else 'no'} (best {best}, worst {worst})")
+    if len(verdicts) == 1:
+        return verdicts[0]
+    return "; ".join(f"{mp}: {v}" for mp, v in zip(mplights, verdicts, strict=True))
 
 
 def table(rows: list[dict]) -> list[str]:

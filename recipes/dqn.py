@@ -7,6 +7,8 @@ DQNAlgoConfig`):
 * ``mplight`` (Chen et al. 2020, AAAI, "Toward A Thousand Lights"): FRAP's phase-competition
   network (:class:`FRAPQNet`) over per-movement pressure (``movement_pressure``), pressure
   reward, one network shared by all intersections;
+* ``mplight_llmtscs``: MPLight with the state and reward of its authors' code, the run behind
+  LLMLight's Table 2 (``movement_pressure_counts``, ``queue_pressure``; see below);
 * ``presslight`` (Wei et al. 2019, KDD): an MLP Q-network (:class:`MLPQNet`) over the vehicles
   in three segments of every incoming lane, the outgoing lanes' vehicles and the phase
   (``lane_segments``), pressure reward;
@@ -42,7 +44,9 @@ Where this differs from the authors (each named in the code too):
   MPLight's code draws once per step for all intersections (``algo.exploration=joint``),
   AttendLight's and PressLight's per intersection;
 * the loss is the TD error of the taken action; Keras' MSE over the target vector also averages
-  the zero errors of the other actions (a constant factor, ``1 / n_actions``, on the gradient);
+  the zero errors of the other actions (a constant factor, ``1 / n_actions``, on the gradient,
+  which Adam's per-parameter normalisation cancels up to its epsilon; the early stopping compares
+  losses of one scale either way);
 * features are scaled by the lanes' jam capacity (:mod:`c2t_env.observations`), the authors feed
   raw vehicle counts; for MPLight, ``algo.observation=movement_pressure_counts`` is their state
   as their code computes it (the incoming lane's count minus the sum over the outgoing road's
@@ -123,8 +127,8 @@ def run_config(cfg: DictConfig) -> DictConfig:
     if cfg.algo.name in PPO_ALGOS or OmegaConf.get_type(cfg.algo) is not DQNAlgoConfig:
         raise RecipeError(
             f"algo={cfg.algo.name} is not a DQN-family baseline: run it with "
-            "python -m recipes.mappo, or pick algo=mplight, presslight, colight, "
-            "efficient_colight, advanced_colight or attendlight"
+            "python -m recipes.mappo, or pick algo=mplight, mplight_llmtscs, presslight, "
+            "colight, efficient_colight, advanced_colight or attendlight"
         )
     env = {}
     if cfg.algo.observation:
@@ -410,7 +414,8 @@ def make_network(env, algo: DQNAlgoConfig | DictConfig) -> torch.nn.Module:
         if not isinstance(obs_fn, MovementObservation):
             raise RecipeError(
                 f"algo.network=frap reads per-movement features: set algo.observation to "
-                f"movement_pressure, efficient_pressure or advanced_state (got {obs_fn.name!r})"
+                "movement_pressure, movement_pressure_counts, efficient_pressure or "
+                f"advanced_state (got {obs_fn.name!r})"
             )
         return FRAPQNet(obs_fn.phase_slots, obs_fn.movement_features, int(algo.hidden_size))
     if algo.network == "attendlight":

@@ -104,3 +104,23 @@ def test_seeds_are_averaged_and_the_order_judged_on_the_means():
     assert cells[11] == "yes (best advanced_colight, worst mplight)"
     one_seed = [c.strip() for c in lines[4].strip("|").split("|")]
     assert one_seed[4] == "320.00 / 106.67 / 53.33"  # no ± for a single seed
+
+
+def test_an_mplight_flavour_is_compared_with_mplights_row_and_judged_on_its_own():
+    runs = [
+        _run("hangzhou_2", "mplight", 0, 340.0),
+        _run("hangzhou_2", "mplight_llmtscs", 0, 360.0),
+        _run("hangzhou_2", "colight", 0, 345.0),
+        _run("hangzhou_2", "advanced_colight", 0, 330.0),
+    ]
+    rows = baselines_llmlight.aggregate(runs)
+    order = baselines_llmlight.order_holds(rows, "hangzhou_2")
+    assert order == (
+        "mplight: no (best advanced_colight, worst colight); "
+        "mplight_llmtscs: yes (best advanced_colight, worst mplight_llmtscs)"
+    )
+    alone = [r for r in rows if r["algo"] != "mplight"]
+    assert baselines_llmlight.order_holds(alone, "hangzhou_2") == (
+        "yes (best advanced_colight, worst mplight_llmtscs)"
+    )
+    assert baselines_llmlight.PUBLISHED_AS["mplight_llmtscs"] == "mplight"

@@ -25,7 +25,15 @@ from recipes.dqn import (
 )
 from recipes.mappo import GROUP, RecipeError, evaluate_controller
 
-ALGOS = ("mplight", "presslight", "colight", "efficient_colight", "advanced_colight", "attendlight")
+ALGOS = (
+    "mplight",
+    "mplight_llmtscs",
+    "presslight",
+    "colight",
+    "efficient_colight",
+    "advanced_colight",
+    "attendlight",
+)
 
 #: Two iterations of two 300 s copies, a few updates: enough to exercise every code path.
 SMOKE = [
