@@ -119,6 +119,12 @@ class Observation:
         return part
 
 
+def _lane_counts(engines: Sequence[Engine]) -> np.ndarray:
+    """Vehicles on every lane of every copy, ``float64[n_copies, n_lanes]``."""
+    n_lanes = engines[0].network.n_lanes
+    return np.stack([e.state.ring_count[:n_lanes] for e in engines]).astype(np.float64)
+
+
 def _padded_index(groups: list[np.ndarray], width: int) -> tuple[np.ndarray, np.ndarray]:
     """An index matrix ``int64[n, width]`` (padding points at 0) and its validity mask."""
     index = np.zeros((len(groups), width), dtype=np.int64)
@@ -169,8 +175,7 @@ class PressureQueue(Observation):
         """Per copy and road link, vehicles per lane: incoming, stopped (queue) and outgoing,
         each ``float64[n_copies, n_roadlinks]``."""
         layout = self.layout
-        n_lanes = engines[0].network.n_lanes
-        counts = np.stack([e.state.ring_count[:n_lanes] for e in engines]).astype(np.float64)
+        counts = _lane_counts(engines)
         stopped = np.stack([e.state.lane_stopped for e in engines]).astype(np.float64)
         in_lanes, in_offsets = layout.roadlink_in_lanes, layout.roadlink_in_offsets
         incoming = segment_sums(counts[:, in_lanes], in_offsets) / self._n_in
@@ -261,8 +266,7 @@ class LaneCounts(Observation):
         return self.max_phases + 1 + self.max_lanes
 
     def batch(self, engines: Sequence[Engine]) -> np.ndarray:
-        n_lanes = engines[0].network.n_lanes
-        counts = np.stack([e.state.ring_count[:n_lanes] for e in engines]) / self._scale
+        counts = _lane_counts(engines) / self._scale
         lanes = counts[:, self._lane] * self._mask
         out = np.concatenate([self._phase_part(engines), lanes], axis=-1)
         return np.clip(out, -OBS_BOUND, OBS_BOUND).astype(np.float32)
@@ -335,8 +339,11 @@ class MovementPressureCounts(MovementObservation):
     ``_get_traffic_movement_pressure_general`` over ``lane_num_vehicle``: one incoming lane per
     movement there, minus the sum over the three lanes of the road it enters).
 
-    The values are vehicle counts, bounded by the most vehicles the lanes of any movement hold
-    (their jam capacity, length / :data:`JAM_SPACING`, summed over both sides, doubled).
+    That is LLMLight's pressure, :meth:`~c2t_env.layout.SignalLayout.movement_pressure_sum`
+    (with several incoming lanes: each lane's count minus the outgoing total, summed). The values
+    are vehicle counts, bounded by the most vehicles the lanes of any movement hold (jam capacity,
+    length / :data:`JAM_SPACING`: the incoming lanes', plus the outgoing lanes' once per incoming
+    lane, doubled).
     """
 
     name = "movement_pressure_counts"
@@ -344,18 +351,13 @@ class MovementPressureCounts(MovementObservation):
     def __init__(self, engine: Engine, layout: SignalLayout) -> None:
         super().__init__(engine, layout)
         capacity = np.maximum(engine.network.lane_length / JAM_SPACING, 1.0)
-        held = segment_sums(
-            capacity[layout.roadlink_in_lanes][None], layout.roadlink_in_offsets
-        ) + segment_sums(capacity[layout.roadlink_out_lanes][None], layout.roadlink_out_offsets)
+        cap_in = segment_sums(capacity[layout.roadlink_in_lanes], layout.roadlink_in_offsets)
+        cap_out = segment_sums(capacity[layout.roadlink_out_lanes], layout.roadlink_out_offsets)
+        held = cap_in + self._n_in * cap_out
         self.bound = float(max(OBS_BOUND, 2.0 * np.ceil(held.max(initial=0.0))))
 
     def movement_values(self, engines: Sequence[Engine]) -> list[np.ndarray]:
-        layout = self.layout
-        n_lanes = engines[0].network.n_lanes
-        counts = np.stack([e.state.ring_count[:n_lanes] for e in engines]).astype(np.float64)
-        incoming = segment_sums(counts[:, layout.roadlink_in_lanes], layout.roadlink_in_offsets)
-        outgoing = segment_sums(counts[:, layout.roadlink_out_lanes], layout.roadlink_out_offsets)
-        return [incoming - outgoing]
+        return [self.layout.movement_pressure_sum(_lane_counts(engines))]
 
 
 class EfficientPressure(MovementObservation):
@@ -454,11 +456,10 @@ class LaneSegments(Observation):
         return counts.reshape(n_lanes, self.segments).astype(np.float64)
 
     def batch(self, engines: Sequence[Engine]) -> np.ndarray:
-        n_lanes = engines[0].network.n_lanes
         seg_capacity = np.maximum(self._capacity / self.segments, 1.0)[:, None]
         segs = np.stack([self._segment_counts(e) for e in engines]) / seg_capacity
         incoming = segs[:, self._lane] * self._mask[..., None]
-        counts = np.stack([e.state.ring_count[:n_lanes] for e in engines]) / self._capacity
+        counts = _lane_counts(engines) / self._capacity
         outgoing = counts[:, self._out] * self._out_mask
         b, n = incoming.shape[:2]
         out = np.concatenate(

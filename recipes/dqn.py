@@ -399,7 +399,7 @@ def make_network(env, algo: DQNAlgoConfig | DictConfig) -> torch.nn.Module:
         RecipeError: An unknown network, or an observation that lacks the structure the network
             reads (FRAP: a movement observation; AttendLight: ``lane_segments``).
     """
-    from c2t_env.observations import LaneSegments, MovementObservation
+    from c2t_env.observations import OBSERVATIONS, LaneSegments, MovementObservation
 
     shape = env.observation_spec[GROUP, "observation"].shape
     obs_dim = int(shape[-1])
@@ -412,10 +412,12 @@ def make_network(env, algo: DQNAlgoConfig | DictConfig) -> torch.nn.Module:
         return CoLightQNet(neighbours, obs_dim, n_actions, int(algo.hidden_size), int(algo.heads))
     if algo.network == "frap":
         if not isinstance(obs_fn, MovementObservation):
+            movement = sorted(
+                n for n, c in OBSERVATIONS.items() if issubclass(c, MovementObservation)
+            )
             raise RecipeError(
-                f"algo.network=frap reads per-movement features: set algo.observation to "
-                "movement_pressure, movement_pressure_counts, efficient_pressure or "
-                f"advanced_state (got {obs_fn.name!r})"
+                "algo.network=frap reads per-movement features: set algo.observation to one of "
+                f"{', '.join(movement)} (got {obs_fn.name!r})"
             )
         return FRAPQNet(obs_fn.phase_slots, obs_fn.movement_features, int(algo.hidden_size))
     if algo.network == "attendlight":
