@@ -595,7 +595,16 @@ def suite_transfer(r: Runner, seeds: tuple[int, ...]) -> SuiteResult:
         "C2T (1% prefs)": _fine_tuned(r, src, tgt),
         "Fusion (50/50)": _fusion(src, tgt),
     }
-    header = ["method", "ATT (s)", "AQL", "AWT (s)", "frames to ATT <= threshold", "paper"]
+    agreement = transfer_agreement(tgt, arms, r.budget.transfer_fraction)
+    header = [
+        "method",
+        "ATT (s)",
+        "AQL",
+        "AWT (s)",
+        "frames to ATT <= threshold",
+        "target AUC / Spearman",
+        "paper",
+    ]
     body, rows = [], []
     for label, reward in arms.items():
         runs = [r.train(target, s, reward) for s in seeds]
@@ -613,17 +622,102 @@ def suite_transfer(r: Runner, seeds: tuple[int, ...]) -> SuiteResult:
                 _cell(v["aql"]),
                 _cell(v["awt"]),
                 steps,
+                _agreement_cell(agreement.get(label)),
                 " / ".join(_paper(x) for x in paper) if paper else "",
             ]
         )
-        rows.append({"method": label, "runs": [x["eval"] for x in runs], "frames_to": reach})
+        rows.append(
+            {
+                "method": label,
+                "runs": [x["eval"] for x in runs],
+                "frames_to": reach,
+                "target_agreement": agreement.get(label),
+            }
+        )
     note = [
         f"Source scorer: {source}; RL on {target}; C2T (1% prefs): the source scorer "
         f"fine-tuned on {r.budget.transfer_fraction:g} of the target's decisive labels; fusion: "
         f"0.5 source + 0.5 target scorer. Threshold: MaxPressure's ATT on {target}, "
-        f"{threshold:.1f} s (evaluated every {r.budget.eval_every} iterations)."
+        f"{threshold:.1f} s (evaluated every {r.budget.eval_every} iterations). Target AUC / "
+        f"Spearman: each arm's scorer on the {target} pairs held out of the target scorer's fit "
+        f"and of the fine-tune ({_held_out_size(agreement)} pairs, rubric labels)."
     ]
     return SuiteResult("transfer", [note, _table(header, body)], rows)
+
+
+def transfer_agreement(tgt, arms: dict[str, list[str]], fraction: float | None) -> dict[str, dict]:
+    """Offline agreement of each transfer arm's scorer with the target's preference labels.
+
+    ``tgt``: the target's :class:`recipes.pipeline.ScorerStages`; ``arms``: each arm's reward
+    overrides (its ``reward.scorer`` or ``reward.scorers`` files are the scorers compared).
+
+    Every arm is scored on the same pairs: the target scorer's validation pairs (its own
+    seeded split, :func:`c2t_reward.distil.scorer.split_pairs`) less the decisive labels the
+    fine-tune saw (:func:`c2t_reward.distil.preferences.fraction_rows` of ``fraction``;
+    ``None``: none left out), so none of the scorers was fitted on them. The fusion arm is the
+    equal-weight sum of its scorers' raw scores (what ``conf/reward/c2t_fusion.yaml`` feeds the
+    normalisation). ``ext-only`` has no scorer.
+
+    Returns:
+        ``{arm: {"auc", "spearman", "n_pairs"}}`` for the arms with a scorer.
+    """
+    import numpy as np
+
+    from c2t_reward.distil.preferences import fraction_rows, preference_pairs
+    from c2t_reward.distil.scorer import (
+        Scorer,
+        observation_table,
+        preference_metrics,
+        split_pairs,
+    )
+    from c2t_reward.observe.buffer import ObservationBuffer
+    from c2t_reward.prefer.labels import LabelSet
+    from c2t_reward.shape.fusion import FusedScorer
+
+    target = Scorer.load(tgt.scorer_path)
+    cfg = target.config
+    pairs = preference_pairs(
+        ObservationBuffer.load(tgt.buffer_path),
+        LabelSet.load(tgt.labels_path),
+        cfg.caption_variant if cfg.uses_captions else None,
+    )
+    _, _, obs_a, obs_b = observation_table(
+        pairs.records_a, pairs.records_b, pairs.captions_a, pairs.captions_b
+    )
+    _, val = split_pairs(obs_a, obs_b, cfg.val_fraction, cfg.seed)
+    held = val if fraction is None else np.setdiff1d(val, fraction_rows(len(pairs), fraction, 0))
+    if len(held) == 0:
+        return {}
+
+    def scorer_of(overrides: list[str]):
+        values = dict(o.split("=", 1) for o in overrides)
+        if "reward.scorers" in values:
+            paths = [v.strip(" '\"") for v in values["reward.scorers"].strip("[]").split(",")]
+            return FusedScorer([Scorer.load(p) for p in paths], [1.0 / len(paths)] * len(paths))
+        return Scorer.load(values["reward.scorer"]) if "reward.scorer" in values else None
+
+    out: dict[str, dict] = {}
+    for label, overrides in arms.items():
+        scorer = scorer_of(overrides)
+        if scorer is None:
+            continue
+        m = preference_metrics(
+            scorer.score(pairs.records_a[held]),
+            scorer.score(pairs.records_b[held]),
+            pairs.labels[held],
+            obs_a[held],
+            obs_b[held],
+        )
+        out[label] = {"auc": m["auc"], "spearman": m["spearman"], "n_pairs": len(held)}
+    return out
+
+
+def _agreement_cell(a: dict | None) -> str:
+    return "" if a is None else f"{a['auc']:.3f} / {a['spearman']:.3f}"
+
+
+def _held_out_size(agreement: dict[str, dict]) -> int:
+    return next(iter(agreement.values()))["n_pairs"] if agreement else 0
 
 
 def _fine_tuned(r: Runner, src, tgt) -> list[str]:

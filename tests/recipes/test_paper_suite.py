@@ -65,6 +65,11 @@ def test_every_suite_writes_its_tables_and_figures(quick):
     transfer = results["transfer"].tables[-1]
     paper_rows = list(paper_suite.PAPER_TRANSFER)
     assert _column(transfer, 0) == [*paper_rows[:2], "C2T target scorer", *paper_rows[2:]]
+    agreement = _column(transfer, _header(transfer).index("target AUC / Spearman"))
+    assert agreement[0] == ""  # ext-only has no scorer
+    for cell in agreement[1:]:
+        auc, rho = (float(x) for x in cell.split(" / "))
+        assert 0.0 <= auc <= 1.0 and -1.0 <= rho <= 1.0
     stress = results["stress"].tables[-1]
     assert sorted(set(_column(stress, 0))) == ["grid_3x4_24h (1800 s)", "grid_3x4_surge (1500 s)"]
     assert _column(stress, 1)[:4] == ["FixedTime", "MaxPressure", "MAPPO ext", "MAPPO c2t"]
@@ -84,6 +89,70 @@ def test_every_suite_writes_its_tables_and_figures(quick):
     curves = results["curves"].tables[0]
     assert _column(curves, 1) == ["ext", "c2t"]
     assert all(int(n) >= 2 for n in _column(curves, 2))
+
+
+def test_transfer_agreement_scores_the_target_scorers_own_validation_pairs(quick):
+    """With no fine-tune rows left out, the target scorer's agreement is its fit's validation
+    AUC and Spearman: the suite re-derives the same held-out pairs."""
+    from recipes.pipeline import scorer_stages
+
+    out, _ = quick
+    budget = paper_suite.BUDGETS["quick"]
+    target = paper_suite.SCENARIOS["quick"].transfer[1]
+    tgt = scorer_stages(
+        out / "pipeline",
+        scenario=target,
+        budget=budget.scorer_budget,
+        seed=0,
+        progress=False,
+        log=lambda m: None,
+    )
+    arms = {"ext": ["reward=ext"], "target": paper_suite._c2t(tgt)}
+    got = paper_suite.transfer_agreement(tgt, arms, None)
+    assert list(got) == ["target"]  # ext-only has no scorer
+    assert got["target"]["auc"] == pytest.approx(tgt.metrics["val_auc"], abs=1e-6)
+    assert got["target"]["spearman"] == pytest.approx(tgt.metrics["val_spearman"], abs=1e-6)
+    fewer = paper_suite.transfer_agreement(tgt, arms, budget.transfer_fraction)
+    assert 0 < fewer["target"]["n_pairs"] < got["target"]["n_pairs"]
+
+
+def test_transfer_finetune_scores_on_the_suites_held_out_pairs(quick):
+    """``benchmarks/transfer_finetune.py``: its zero-shot and target rows are the transfer
+    table's agreement figures for the same fraction seed, and each fine-tune is a scorer of its
+    own (fitted on the drawn labels, scored on pairs none of them saw)."""
+    import transfer_finetune
+
+    from recipes.pipeline import scorer_stages
+
+    out, _ = quick
+    budget = paper_suite.BUDGETS["quick"]
+    source, target = paper_suite.SCENARIOS["quick"].transfer
+    src, tgt = (
+        scorer_stages(
+            out / "pipeline",
+            scenario=name,
+            budget=budget.scorer_budget,
+            seed=0,
+            progress=False,
+            log=lambda m: None,
+        )
+        for name in (source, target)
+    )
+    fraction = budget.transfer_fraction
+    rows = transfer_finetune.study(src, tgt, fraction, [0, 1])
+    assert [r["fraction_seed"] for r in rows] == [0, 1]
+    suite = paper_suite.transfer_agreement(
+        tgt, {"zero": paper_suite._c2t(src), "target": paper_suite._c2t(tgt)}, fraction
+    )
+    assert rows[0]["zero-shot"][0] == pytest.approx(suite["zero"]["auc"], abs=1e-12)
+    assert rows[0]["target scorer"][1] == pytest.approx(suite["target"]["spearman"], abs=1e-12)
+    assert rows[0]["held_out_pairs"] == suite["zero"]["n_pairs"]
+    for row in rows:
+        assert row["labels"] == max(1, round(fraction * row["of_labels"]))
+        scores = [v for v in row.values() if isinstance(v, tuple)]
+        assert len(scores) == 4 + len(transfer_finetune.FIXED)
+        assert all(0.0 <= auc <= 1.0 and -1.0 <= rho <= 1.0 for auc, rho in scores)
+        assert row["from scratch"] != row["zero-shot"]  # a different scorer, scored alike
 
 
 def test_a_rerun_takes_every_run_from_the_cache(quick):
