@@ -283,6 +283,7 @@ class Runner:
     log: Any = print
     rl_baselines: bool = True  # run recipes.dqn's baselines where that recipe exists
     main_scenarios: tuple[str, ...] | None = None  # in place of the budget's main scenarios
+    scale_scenarios: tuple[str, ...] | None = None  # in place of the budget's scale scenarios
     runs: list[RunLog] = field(default_factory=list)
 
     def __post_init__(self) -> None:
@@ -290,6 +291,8 @@ class Runner:
         self.scenarios = SCENARIOS[self.budget_name]
         if self.main_scenarios:
             self.scenarios = replace(self.scenarios, main=tuple(self.main_scenarios))
+        if self.scale_scenarios:
+            self.scenarios = replace(self.scenarios, scale=tuple(self.scale_scenarios))
         self.cache = self.out / "cache"
         self.cache.mkdir(parents=True, exist_ok=True)
         self.code_env = code_digest(("c2t_env",))
@@ -1049,6 +1052,7 @@ def run_suites(
     progress: bool = False,
     rl_baselines: bool = True,
     main_scenarios: tuple[str, ...] | None = None,
+    scale_scenarios: tuple[str, ...] | None = None,
     log=print,
 ) -> dict[str, SuiteResult]:
     """Run the named suites (``all`` for every one) and write their tables; returns them."""
@@ -1059,6 +1063,19 @@ def run_suites(
         raise SuiteError(f"--suite: unknown {', '.join(bad)}; expected all or {', '.join(SUITES)}")
     if budget not in BUDGETS:
         raise SuiteError(f"--budget must be one of {', '.join(BUDGETS)}, got {budget!r}")
+    from c2t_env.scenarios.registry import list_scenarios
+
+    known = list_scenarios()
+    for option, names in (
+        ("--main-scenarios", main_scenarios),
+        ("--scale-scenarios", scale_scenarios),
+    ):
+        unknown = [n for n in names or () if n not in known]
+        if unknown:
+            raise SuiteError(
+                f"{option}: unknown scenario {', '.join(unknown)}; expected any of "
+                f"{', '.join(known)} (`python -m c2t_env scenarios`)"
+            )
     write = budget == "paper" if write is None else write
     out = Path(out).resolve()
     runner = Runner(
@@ -1068,6 +1085,7 @@ def run_suites(
         log=log,
         rl_baselines=rl_baselines,
         main_scenarios=main_scenarios,
+        scale_scenarios=scale_scenarios,
     )
     seeds = tuple(seeds) if seeds else runner.budget.seeds
     results = {}
@@ -1138,6 +1156,12 @@ def main(argv: list[str] | None = None) -> int:
         help="the main and curves suites' scenarios (default: budget's)",
     )
     parser.add_argument(
+        "--scale-scenarios",
+        nargs="+",
+        help="the scale suite's large networks (default: budget's; e.g. newyork_16x3 alone: "
+        "grid_28x7's 196 signals are the costliest runs of the suite)",
+    )
+    parser.add_argument(
         "--no-rl-baselines", action="store_true", help="leave out recipes.dqn's baselines"
     )
     args = parser.parse_args(argv)
@@ -1151,6 +1175,7 @@ def main(argv: list[str] | None = None) -> int:
             progress=args.progress,
             rl_baselines=not args.no_rl_baselines,
             main_scenarios=tuple(args.main_scenarios) if args.main_scenarios else None,
+            scale_scenarios=tuple(args.scale_scenarios) if args.scale_scenarios else None,
         )
     except SuiteError as exc:
         parser.error(str(exc))

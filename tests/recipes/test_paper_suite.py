@@ -177,6 +177,16 @@ def test_bad_suite_and_budget_are_named():
         paper_suite.run_suites(["nope"], budget="quick", out="unused")
     with pytest.raises(paper_suite.SuiteError, match="--budget must be one of"):
         paper_suite.run_suites(["main"], budget="huge", out="unused")
+    with pytest.raises(paper_suite.SuiteError, match="--scale-scenarios: unknown scenario ny"):
+        paper_suite.run_suites(["scale"], budget="quick", out="unused", scale_scenarios=("ny",))
+    with pytest.raises(paper_suite.SuiteError, match="--main-scenarios: unknown scenario j9"):
+        paper_suite.run_suites(["main"], budget="quick", out="unused", main_scenarios=("j9",))
+
+
+def test_scale_scenarios_replace_the_budgets(tmp_path):
+    runner = paper_suite.Runner(tmp_path, "paper", scale_scenarios=("newyork_16x3",))
+    assert runner.scenarios.scale == ("newyork_16x3",)
+    assert runner.scenarios.main == paper_suite.SCENARIOS["paper"].main
 
 
 def test_a_suites_tables_and_figures_go_between_its_readme_markers(quick, tmp_path):
