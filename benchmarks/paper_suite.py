@@ -666,28 +666,11 @@ def transfer_agreement(tgt, arms: dict[str, list[str]], fraction: float | None) 
     """
     import numpy as np
 
-    from c2t_reward.distil.preferences import fraction_rows, preference_pairs
-    from c2t_reward.distil.scorer import (
-        Scorer,
-        observation_table,
-        preference_metrics,
-        split_pairs,
-    )
-    from c2t_reward.observe.buffer import ObservationBuffer
-    from c2t_reward.prefer.labels import LabelSet
+    from c2t_reward.distil.preferences import fraction_rows
+    from c2t_reward.distil.scorer import Scorer
     from c2t_reward.shape.fusion import FusedScorer
 
-    target = Scorer.load(tgt.scorer_path)
-    cfg = target.config
-    pairs = preference_pairs(
-        ObservationBuffer.load(tgt.buffer_path),
-        LabelSet.load(tgt.labels_path),
-        cfg.caption_variant if cfg.uses_captions else None,
-    )
-    _, _, obs_a, obs_b = observation_table(
-        pairs.records_a, pairs.records_b, pairs.captions_a, pairs.captions_b
-    )
-    _, val = split_pairs(obs_a, obs_b, cfg.val_fraction, cfg.seed)
+    pairs, obs_a, obs_b, val = target_pairs(tgt)
     held = val if fraction is None else np.setdiff1d(val, fraction_rows(len(pairs), fraction, 0))
     if len(held) == 0:
         return {}
@@ -704,15 +687,47 @@ def transfer_agreement(tgt, arms: dict[str, list[str]], fraction: float | None) 
         scorer = scorer_of(overrides)
         if scorer is None:
             continue
-        m = preference_metrics(
-            scorer.score(pairs.records_a[held]),
-            scorer.score(pairs.records_b[held]),
-            pairs.labels[held],
-            obs_a[held],
-            obs_b[held],
-        )
-        out[label] = {"auc": m["auc"], "spearman": m["spearman"], "n_pairs": len(held)}
+        auc, rho = agreement(scorer, pairs, obs_a, obs_b, held)
+        out[label] = {"auc": auc, "spearman": rho, "n_pairs": len(held)}
     return out
+
+
+def target_pairs(tgt):
+    """The target's decisive preference pairs in its scorer's caption variant, their
+    observation ids and the target scorer's validation pairs (``(pairs, obs_a, obs_b, val)``:
+    the split :func:`c2t_reward.distil.scorer.fit` made). ``tgt``: its
+    :class:`recipes.pipeline.ScorerStages`."""
+    from c2t_reward.distil.preferences import preference_pairs
+    from c2t_reward.distil.scorer import Scorer, observation_table, split_pairs
+    from c2t_reward.observe.buffer import ObservationBuffer
+    from c2t_reward.prefer.labels import LabelSet
+
+    cfg = Scorer.load(tgt.scorer_path).config
+    pairs = preference_pairs(
+        ObservationBuffer.load(tgt.buffer_path),
+        LabelSet.load(tgt.labels_path),
+        cfg.caption_variant if cfg.uses_captions else None,
+    )
+    _, _, obs_a, obs_b = observation_table(
+        pairs.records_a, pairs.records_b, pairs.captions_a, pairs.captions_b
+    )
+    _, val = split_pairs(obs_a, obs_b, cfg.val_fraction, cfg.seed)
+    return pairs, obs_a, obs_b, val
+
+
+def agreement(scorer, pairs, obs_a, obs_b, rows) -> tuple[float, float]:
+    """``(AUC, Spearman)`` of ``scorer`` (anything with ``score(records)``) on the ``rows`` of
+    :func:`target_pairs`'s pairs (:func:`c2t_reward.distil.scorer.preference_metrics`)."""
+    from c2t_reward.distil.scorer import preference_metrics
+
+    m = preference_metrics(
+        scorer.score(pairs.records_a[rows]),
+        scorer.score(pairs.records_b[rows]),
+        pairs.labels[rows],
+        obs_a[rows],
+        obs_b[rows],
+    )
+    return m["auc"], m["spearman"]
 
 
 def _agreement_cell(a: dict | None) -> str:

@@ -38,24 +38,16 @@ def study(src, tgt, fraction: float, fraction_seeds: list[int]) -> list[dict]:
     """One row per fraction seed: the ``(AUC, Spearman)`` of each scorer (module docstring) on
     the held-out target pairs, plus ``labels``, ``held_out_pairs`` and the val-selected
     fine-tune's ``best_epoch``. ``src`` / ``tgt``: :class:`recipes.pipeline.ScorerStages`."""
-    from c2t_reward.distil.preferences import fit_labels, fraction_rows, preference_pairs
-    from c2t_reward.distil.scorer import (
-        Scorer,
-        observation_table,
-        preference_metrics,
-        split_pairs,
-    )
+    from paper_suite import agreement, target_pairs
+
+    from c2t_reward.distil.preferences import fit_labels, fraction_rows
+    from c2t_reward.distil.scorer import Scorer
     from c2t_reward.observe.buffer import ObservationBuffer
     from c2t_reward.prefer.labels import LabelSet
 
     source, target = Scorer.load(src.scorer_path), Scorer.load(tgt.scorer_path)
     buffer, labels = ObservationBuffer.load(tgt.buffer_path), LabelSet.load(tgt.labels_path)
-    cfg = target.config
-    pairs = preference_pairs(buffer, labels, cfg.caption_variant if cfg.uses_captions else None)
-    _, _, obs_a, obs_b = observation_table(
-        pairs.records_a, pairs.records_b, pairs.captions_a, pairs.captions_b
-    )
-    _, val = split_pairs(obs_a, obs_b, cfg.val_fraction, cfg.seed)
+    pairs, obs_a, obs_b, val = target_pairs(tgt)
 
     rows: list[dict] = []
     for fseed in fraction_seeds:
@@ -63,14 +55,7 @@ def study(src, tgt, fraction: float, fraction_seeds: list[int]) -> list[dict]:
         held = np.setdiff1d(val, drawn)
 
         def agree(scorer, held=held) -> tuple[float, float]:
-            m = preference_metrics(
-                scorer.score(pairs.records_a[held]),
-                scorer.score(pairs.records_b[held]),
-                pairs.labels[held],
-                obs_a[held],
-                obs_b[held],
-            )
-            return m["auc"], m["spearman"]
+            return agreement(scorer, pairs, obs_a, obs_b, held)
 
         row = {
             "fraction_seed": fseed,
@@ -89,7 +74,7 @@ def study(src, tgt, fraction: float, fraction_seeds: list[int]) -> list[dict]:
                 buffer, labels, fixed, init=source, fraction=fraction, fraction_seed=fseed
             )
             row[f"fine-tune, {epochs} epochs, lr {lr:g}"] = agree(fit.scorer)
-        scratch = dataclasses.replace(cfg, val_fraction=0.0, epochs=30)
+        scratch = dataclasses.replace(target.config, val_fraction=0.0, epochs=30)
         fit = fit_labels(buffer, labels, scratch, fraction=fraction, fraction_seed=fseed)
         row["from scratch"] = agree(fit.scorer)
         rows.append(row)

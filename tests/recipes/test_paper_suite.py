@@ -91,22 +91,22 @@ def test_every_suite_writes_its_tables_and_figures(quick):
     assert all(int(n) >= 2 for n in _column(curves, 2))
 
 
+def _quick_stages(out, scenario: str):
+    """The quick suite's (cached) scorer stages of ``scenario``."""
+    from recipes.pipeline import scorer_stages
+
+    budget = paper_suite.BUDGETS["quick"].scorer_budget
+    return scorer_stages(
+        out / "pipeline", scenario=scenario, budget=budget, seed=0, progress=False, log=print
+    )
+
+
 def test_transfer_agreement_scores_the_target_scorers_own_validation_pairs(quick):
     """With no fine-tune rows left out, the target scorer's agreement is its fit's validation
     AUC and Spearman: the suite re-derives the same held-out pairs."""
-    from recipes.pipeline import scorer_stages
-
     out, _ = quick
     budget = paper_suite.BUDGETS["quick"]
-    target = paper_suite.SCENARIOS["quick"].transfer[1]
-    tgt = scorer_stages(
-        out / "pipeline",
-        scenario=target,
-        budget=budget.scorer_budget,
-        seed=0,
-        progress=False,
-        log=lambda m: None,
-    )
+    tgt = _quick_stages(out, paper_suite.SCENARIOS["quick"].transfer[1])
     arms = {"ext": ["reward=ext"], "target": paper_suite._c2t(tgt)}
     got = paper_suite.transfer_agreement(tgt, arms, None)
     assert list(got) == ["target"]  # ext-only has no scorer
@@ -122,22 +122,9 @@ def test_transfer_finetune_scores_on_the_suites_held_out_pairs(quick):
     own (fitted on the drawn labels, scored on pairs none of them saw)."""
     import transfer_finetune
 
-    from recipes.pipeline import scorer_stages
-
     out, _ = quick
     budget = paper_suite.BUDGETS["quick"]
-    source, target = paper_suite.SCENARIOS["quick"].transfer
-    src, tgt = (
-        scorer_stages(
-            out / "pipeline",
-            scenario=name,
-            budget=budget.scorer_budget,
-            seed=0,
-            progress=False,
-            log=lambda m: None,
-        )
-        for name in (source, target)
-    )
+    src, tgt = (_quick_stages(out, name) for name in paper_suite.SCENARIOS["quick"].transfer)
     fraction = budget.transfer_fraction
     rows = transfer_finetune.study(src, tgt, fraction, [0, 1])
     assert [r["fraction_seed"] for r in rows] == [0, 1]
