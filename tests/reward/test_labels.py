@@ -353,7 +353,9 @@ def test_concurrent_labellers_share_the_questions(tmp_path) -> None:
     )
     procs = [
         subprocess.Popen(
-            _label_command(path, db, tmp_path / f"set{k}.npz", n_pairs, seed=0, sleep=0.003),
+            # 20 ms a question: the run outlasts the second interpreter's start on a loaded
+            # machine (at 3 ms the first labeller could finish alone under the full suite)
+            _label_command(path, db, tmp_path / f"set{k}.npz", n_pairs, seed=0, sleep=0.02),
             stdout=subprocess.PIPE,
             stderr=subprocess.PIPE,
             text=True,
