@@ -658,8 +658,9 @@ def transfer_agreement(tgt, arms: dict[str, list[str]], fraction: float | None) 
     seeded split, :func:`c2t_reward.distil.scorer.split_pairs`) less the decisive labels the
     fine-tune saw (:func:`c2t_reward.distil.preferences.fraction_rows` of ``fraction``;
     ``None``: none left out), so none of the scorers was fitted on them. The fusion arm is the
-    equal-weight sum of its scorers' raw scores (what ``conf/reward/c2t_fusion.yaml`` feeds the
-    normalisation). ``ext-only`` has no scorer.
+    weighted sum of its scorers' raw scores (``reward.scorer_weights``, what the training feeds
+    the normalisation; both loaded by :func:`recipes.mappo.load_scorer`, as the training does).
+    ``ext-only`` has no scorer.
 
     Returns:
         ``{arm: {"auc", "spearman", "n_pairs"}}`` for the arms with a scorer.
@@ -667,8 +668,8 @@ def transfer_agreement(tgt, arms: dict[str, list[str]], fraction: float | None) 
     import numpy as np
 
     from c2t_reward.distil.preferences import fraction_rows
-    from c2t_reward.distil.scorer import Scorer
-    from c2t_reward.shape.fusion import FusedScorer
+    from recipes.config import compose_config
+    from recipes.mappo import load_scorer
 
     pairs, obs_a, obs_b, val = target_pairs(tgt)
     held = val if fraction is None else np.setdiff1d(val, fraction_rows(len(pairs), fraction, 0))
@@ -676,11 +677,9 @@ def transfer_agreement(tgt, arms: dict[str, list[str]], fraction: float | None) 
         return {}
 
     def scorer_of(overrides: list[str]):
-        values = dict(o.split("=", 1) for o in overrides)
-        if "reward.scorers" in values:
-            paths = [v.strip(" '\"") for v in values["reward.scorers"].strip("[]").split(",")]
-            return FusedScorer([Scorer.load(p) for p in paths], [1.0 / len(paths)] * len(paths))
-        return Scorer.load(values["reward.scorer"]) if "reward.scorer" in values else None
+        """The scorer (or fusion) the arm's training rewards with; ``None`` without one."""
+        reward = compose_config(overrides).reward
+        return load_scorer(reward) if reward.get("scorer") or reward.get("scorers") else None
 
     out: dict[str, dict] = {}
     for label, overrides in arms.items():

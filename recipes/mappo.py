@@ -146,7 +146,7 @@ def reward_settings(reward_cfg: RewardConfig | DictConfig, total_frames: int, ga
         raise RecipeError(
             f"reward.schedule must be one of {', '.join(schedules)}, got {reward_cfg.schedule!r}"
         )
-    scorer = _load_scorer(reward_cfg)
+    scorer = load_scorer(reward_cfg)
     mask = None
     if reward_cfg.use_mask:
         mask = SafetyMask(
@@ -169,7 +169,7 @@ def reward_settings(reward_cfg: RewardConfig | DictConfig, total_frames: int, ga
     }
 
 
-def _load_scorer(reward_cfg: RewardConfig | DictConfig):
+def load_scorer(reward_cfg: RewardConfig | DictConfig):
     """``reward.scorer`` loaded, or ``reward.scorers`` fused with ``reward.scorer_weights``
     (:class:`~c2t_reward.shape.fusion.FusedScorer`), or ``None`` without the intrinsic stream."""
     scorers = list(reward_cfg.get("scorers") or [])
