@@ -69,6 +69,16 @@ from _common import HERE, append_block, mean_std, replace_section, run_meta, wri
 
 ROOT = HERE.parent
 SUITES = ("main", "scale", "transfer", "stress", "ablation", "captions", "curves")
+#: The ``SuiteScenarios`` field each suite runs on.
+SUITE_SCENARIOS = {
+    "main": "main",
+    "scale": "scale",
+    "transfer": "transfer",
+    "stress": "stress",
+    "ablation": "ablation",
+    "captions": "captions",
+    "curves": "main",
+}
 METRICS = (
     "att",
     "aql",
@@ -284,6 +294,7 @@ class Runner:
     rl_baselines: bool = True  # run recipes.dqn's baselines where that recipe exists
     main_scenarios: tuple[str, ...] | None = None  # in place of the budget's main scenarios
     scale_scenarios: tuple[str, ...] | None = None  # in place of the budget's scale scenarios
+    ablation_scenario: str | None = None  # in place of the budget's ablation scenario
     runs: list[RunLog] = field(default_factory=list)
 
     def __post_init__(self) -> None:
@@ -293,11 +304,24 @@ class Runner:
             self.scenarios = replace(self.scenarios, main=tuple(self.main_scenarios))
         if self.scale_scenarios:
             self.scenarios = replace(self.scenarios, scale=tuple(self.scale_scenarios))
+        if self.ablation_scenario:
+            self.scenarios = replace(self.scenarios, ablation=self.ablation_scenario)
         self.cache = self.out / "cache"
         self.cache.mkdir(parents=True, exist_ok=True)
         self.code_env = code_digest(("c2t_env",))
         self.code_all = code_digest(("c2t_env", "c2t_reward", "recipes", "conf"))
         self._policies: dict[str, Any] = {}
+
+    def key(self, suite: str) -> str:
+        """The name suite ``suite``'s outputs go under: the suite's own name on the budget's
+        scenarios, else ``<suite>-<scenario>[+<scenario>...]`` (``ablation-newyork_16x3``), so
+        that a run on other scenarios keeps its own tables, figures, results JSON and README
+        section beside the default run's."""
+        field_name = SUITE_SCENARIOS[suite]
+        ours = getattr(self.scenarios, field_name)
+        if ours == getattr(SCENARIOS[self.budget_name], field_name):
+            return suite
+        return f"{suite}-{'+'.join((ours,) if isinstance(ours, str) else ours)}"
 
     # -------------------------------------------------------------- cached stages
     def _cached(self, kind: str, name: str, key: str, compute) -> dict:
@@ -852,7 +876,7 @@ def suite_ablation(r: Runner, seeds: tuple[int, ...]) -> SuiteResult:
         v = _rows_mean(runs, keys)
         body.append([label, *(_cell(v[k]) for k in keys)])
         rows.append({"arm": label, "runs": runs})
-    figure = r.out / "ablation.png"
+    figure = r.out / f"{r.key('ablation')}.png"
     plot_bars(rows, keys[:3], figure, f"C2T ablation on {scenario} ({_n_seeds(seeds)})")
     return SuiteResult("ablation", [_table(header, body)], rows, [figure])
 
@@ -1035,11 +1059,14 @@ def readme_markers(name: str) -> tuple[str, str]:
     return f"<!-- paper-suite-{name}:start -->", f"<!-- paper-suite-{name}:end -->"
 
 
-def update_readme(result: SuiteResult, caption: str, readme: Path | None = None) -> bool:
+def update_readme(
+    result: SuiteResult, caption: str, readme: Path | None = None, key: str | None = None
+) -> bool:
     """Put ``result``'s tables, under ``caption``, and its figures (copied to ``docs/
-    paper_suite/``, the README's copy) between the suite's README markers, replacing what was
-    there. Returns False, leaving the README alone, when it has no such markers (a missing
-    section is added by hand, where it belongs)."""
+    paper_suite/``, the README's copy) between the README markers of ``key`` (default: the
+    suite's name; :meth:`Runner.key` for a run on other scenarios), replacing what was there.
+    Returns False, leaving the README alone, when it has no such markers (a missing section is
+    added by hand, where it belongs)."""
     readme = README if readme is None else readme
     figures = readme.parent / FIGURES.relative_to(ROOT)
     shown = [fig for fig in result.figures if fig.exists()]
@@ -1047,7 +1074,7 @@ def update_readme(result: SuiteResult, caption: str, readme: Path | None = None)
     parts += [
         f"![{f.stem}]({(figures / f.name).relative_to(readme.parent).as_posix()})" for f in shown
     ]
-    if not replace_section(readme, *readme_markers(result.name), "\n\n".join(parts)):
+    if not replace_section(readme, *readme_markers(key or result.name), "\n\n".join(parts)):
         return False
     for fig in shown:
         figures.mkdir(parents=True, exist_ok=True)
@@ -1067,6 +1094,7 @@ def run_suites(
     rl_baselines: bool = True,
     main_scenarios: tuple[str, ...] | None = None,
     scale_scenarios: tuple[str, ...] | None = None,
+    ablation_scenario: str | None = None,
     log=print,
 ) -> dict[str, SuiteResult]:
     """Run the named suites (``all`` for every one) and write their tables; returns them."""
@@ -1083,6 +1111,7 @@ def run_suites(
     for option, names in (
         ("--main-scenarios", main_scenarios),
         ("--scale-scenarios", scale_scenarios),
+        ("--ablation-scenario", (ablation_scenario,) if ablation_scenario else None),
     ):
         unknown = [n for n in names or () if n not in known]
         if unknown:
@@ -1100,6 +1129,7 @@ def run_suites(
         rl_baselines=rl_baselines,
         main_scenarios=main_scenarios,
         scale_scenarios=scale_scenarios,
+        ablation_scenario=ablation_scenario,
     )
     seeds = tuple(seeds) if seeds else runner.budget.seeds
     results = {}
@@ -1109,8 +1139,10 @@ def run_suites(
         result = SUITE_FUNCS[name](runner, seeds)
         wall = time.perf_counter() - t0
         runs = runner.runs[first:]
+        key = runner.key(name)  # the suite's name, or its name and scenarios off the default
         meta = run_meta(
             suite=name,
+            scenarios=getattr(runner.scenarios, SUITE_SCENARIOS[name]),
             budget=budget,
             budget_settings=asdict(runner.budget),
             seeds=list(seeds),
@@ -1123,16 +1155,18 @@ def run_suites(
         )
         tables = [*result.tables, timing]
         text = "\n\n".join("\n".join(t) for t in tables)
-        (out / f"{name}.md").write_text(
-            f"# {name} (budget {budget}, seeds {list(seeds)})\n\n{text}\n"
+        (out / f"{key}.md").write_text(
+            f"# {key} (budget {budget}, seeds {list(seeds)})\n\n{text}\n"
         )
         payload = {**meta, "rows": result.rows, "runs": [asdict(x) for x in runs]}
-        (out / f"{name}.json").write_text(json.dumps(payload, indent=2, default=str))
-        log(f"\n== {name}: {wall:.0f} s; {out / (name + '.md')}\n{text}")
+        (out / f"{key}.json").write_text(json.dumps(payload, indent=2, default=str))
+        log(f"\n== {key}: {wall:.0f} s; {out / (key + '.md')}\n{text}")
         if write:
-            write_results(f"paper_suite_{name}", meta, result.rows)
+            write_results(f"paper_suite_{key}", meta, result.rows)
             note = f"paper_suite --suite {name} --budget {budget}, seeds {list(seeds)}"
-            append_block(f"paper_suite {name}", meta, tables, note)
+            if key != name:
+                note += f", scenarios {meta['scenarios']}"
+            append_block(f"paper_suite {key}", meta, tables, note)
             if budget == "paper":
                 spent = sum(x.seconds for x in runs)  # cached runs count their first time
                 caption = (
@@ -1140,7 +1174,7 @@ def run_suites(
                     f"{', '.join(map(str, seeds))}; its runs took {spent / 60:.0f} min of wall "
                     f"time on {meta['cpus']} cores (each run's: `benchmarks/RESULTS.md`).*"
                 )
-                update_readme(result, caption)
+                update_readme(result, caption, key=key)
         results[name] = result
     return results
 
@@ -1176,6 +1210,11 @@ def main(argv: list[str] | None = None) -> int:
         "grid_28x7's 196 signals are the costliest runs of the suite)",
     )
     parser.add_argument(
+        "--ablation-scenario",
+        help="the ablation suite's scenario (default: budget's); a run off the default keeps "
+        "its own tables, figure and README section (ablation-<scenario>)",
+    )
+    parser.add_argument(
         "--no-rl-baselines", action="store_true", help="leave out recipes.dqn's baselines"
     )
     args = parser.parse_args(argv)
@@ -1190,6 +1229,7 @@ def main(argv: list[str] | None = None) -> int:
             rl_baselines=not args.no_rl_baselines,
             main_scenarios=tuple(args.main_scenarios) if args.main_scenarios else None,
             scale_scenarios=tuple(args.scale_scenarios) if args.scale_scenarios else None,
+            ablation_scenario=args.ablation_scenario,
         )
     except SuiteError as exc:
         parser.error(str(exc))

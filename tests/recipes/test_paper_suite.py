@@ -168,12 +168,57 @@ def test_bad_suite_and_budget_are_named():
         paper_suite.run_suites(["scale"], budget="quick", out="unused", scale_scenarios=("ny",))
     with pytest.raises(paper_suite.SuiteError, match="--main-scenarios: unknown scenario j9"):
         paper_suite.run_suites(["main"], budget="quick", out="unused", main_scenarios=("j9",))
+    with pytest.raises(paper_suite.SuiteError, match="--ablation-scenario: unknown scenario j9"):
+        paper_suite.run_suites(["ablation"], budget="quick", out="unused", ablation_scenario="j9")
 
 
 def test_scale_scenarios_replace_the_budgets(tmp_path):
     runner = paper_suite.Runner(tmp_path, "paper", scale_scenarios=("newyork_16x3",))
     assert runner.scenarios.scale == ("newyork_16x3",)
     assert runner.scenarios.main == paper_suite.SCENARIOS["paper"].main
+
+
+def test_a_run_off_the_default_scenarios_has_its_own_key(tmp_path):
+    default = paper_suite.Runner(
+        tmp_path, "paper", main_scenarios=paper_suite.SCENARIOS["paper"].main
+    )
+    assert [default.key(name) for name in paper_suite.SUITES] == list(paper_suite.SUITES)
+    runner = paper_suite.Runner(
+        tmp_path,
+        "paper",
+        scale_scenarios=("newyork_16x3",),
+        ablation_scenario="newyork_16x3",
+        main_scenarios=("jinan_1", "hangzhou_1"),
+    )
+    assert runner.scenarios.ablation == "newyork_16x3"
+    assert runner.key("ablation") == "ablation-newyork_16x3"
+    assert runner.key("scale") == "scale-newyork_16x3"
+    assert runner.key("main") == runner.key("curves").replace("curves", "main")
+    assert runner.key("main") == "main-jinan_1+hangzhou_1"
+    assert runner.key("transfer") == "transfer"
+
+
+def test_an_ablation_off_the_default_scenario_keeps_the_defaults_outputs(quick):
+    out, first = quick
+    before = (out / "ablation.json").read_text()
+    again = paper_suite.run_suites(  # grid_4x4's scorer, ext and c2t come from the scale suite
+        ["ablation"],
+        budget="quick",
+        out=out,
+        write=False,
+        log=lambda m: None,
+        ablation_scenario="grid_4x4",
+    )
+    key = "ablation-grid_4x4"
+    data = json.loads((out / f"{key}.json").read_text())
+    assert data["scenarios"] == "grid_4x4" and data["suite"] == "ablation"
+    assert (out / f"{key}.md").exists() and (out / f"{key}.png").stat().st_size > 5000
+    assert again["ablation"].figures == [out / f"{key}.png"]
+    assert _column(again["ablation"].tables[0], 0) == ["MAPPO ext", *paper_suite.ABLATIONS]
+    assert again["ablation"].tables != first["ablation"].tables  # another network's runs
+    assert (out / "ablation.json").read_text() == before  # the default run's are kept
+    cached = {r["name"]: r["cached"] for r in data["runs"]}
+    assert cached["mappo grid_4x4 seed 0 reward=ext"]  # trained once, by the scale suite
 
 
 def test_a_suites_tables_and_figures_go_between_its_readme_markers(quick, tmp_path):
@@ -197,6 +242,12 @@ def test_a_suites_tables_and_figures_go_between_its_readme_markers(quick, tmp_pa
     readme.write_text("no markers\n")
     assert not paper_suite.update_readme(ablation, "*caption*", readme)
     assert readme.read_text() == "no markers\n"
+    # a run off the default scenarios goes to its key's section only
+    begin2, end2 = paper_suite.readme_markers("ablation-newyork_16x3")
+    readme.write_text(f"{begin}\nold\n{end}\n{begin2}\nold\n{end2}\n")
+    assert paper_suite.update_readme(ablation, "*ny*", readme, key="ablation-newyork_16x3")
+    text = readme.read_text()
+    assert text.startswith(f"{begin}\nold\n{end}\n") and "*ny*" in text[text.index(begin2) :]
 
 
 def test_the_readme_has_a_section_for_every_suite():
