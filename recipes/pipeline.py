@@ -126,6 +126,7 @@ def scorer_stages(
     budget: str | Budget = "demo",
     seed: int = 0,
     judge: str = "rubric",
+    judge_options: dict[str, Any] | None = None,
     prompt: str = "default",
     scorer_options: dict[str, Any] | None = None,
     progress: bool = True,
@@ -137,7 +138,9 @@ def scorer_stages(
     need one fixed scorer (``benchmarks/c2t_sweep.py``) call it alone. ``scorer_options`` are
     further :class:`~c2t_reward.distil.scorer.ScorerConfig` fields of stage 3 (e.g. the caption
     ablation's ``variant`` and ``caption_variant``): the scorers of several options share stages
-    1-2, and each has its own stage 3.
+    1-2, and each has its own stage 3. ``judge_options`` are the judge's keyword arguments (the
+    rubric's ``ttc_threshold``, ``margin``, ...; ``c2t label --judge-option``); they are part of
+    the judge's model id, so other options label (and fit) afresh.
     """
     from c2t_reward.distil.preferences import fit_labels
     from c2t_reward.distil.scorer import ScorerConfig
@@ -151,6 +154,10 @@ def scorer_stages(
     from recipes.mappo import env_options
 
     budget = _budget(budget)[1]
+    try:  # before any stage runs: a bad option fails at once
+        the_judge = make_judge(judge, **(judge_options or {}))
+    except TypeError as exc:
+        raise PipelineError(f"judge_options of the {judge} judge: {exc}") from None
     out = Path(out_dir).resolve()
     cache = out / "cache"
     cache.mkdir(parents=True, exist_ok=True)
@@ -193,7 +200,6 @@ def scorer_stages(
     timings["collect"] = st_collect.info()["seconds"]
 
     # 2. pairs + labels --------------------------------------------------------------------
-    the_judge = make_judge(judge)
     the_prompt = load_prompt(prompt)
     pair_cfg = PairConfig()
     st_label = Stage(
@@ -295,6 +301,7 @@ def run_pipeline(
     prompt: str = "default",
     progress: bool = True,
     log=print,
+    judge_options: dict[str, Any] | None = None,
 ) -> dict:
     """Run (or resume) the whole pipeline; returns the results written to ``results.json``."""
     from c2t_reward.observe.collect import c2t_version
@@ -312,6 +319,7 @@ def run_pipeline(
         budget=budget,
         seed=seed,
         judge=judge,
+        judge_options=judge_options,
         prompt=prompt,
         progress=progress,
         log=log,
@@ -401,6 +409,7 @@ def run_pipeline(
         "budget_settings": asdict(budget),
         "seed": seed,
         "judge": judge,
+        "judge_options": dict(judge_options or {}),
         "judge_model_id": stages.judge_model_id,
         "prompt": prompt,
         "records": stages.records,
@@ -558,6 +567,13 @@ def register(subparsers: argparse._SubParsersAction) -> None:
     p.add_argument("--seed", type=int, default=0, help="seed of every stage")
     p.add_argument("--judge", default="rubric", help="rubric (default), llama_cpp or openai")
     p.add_argument(
+        "--judge-option",
+        action="append",
+        metavar="KEY=VALUE",
+        help="a judge keyword argument, repeatable (e.g. ttc_threshold=1.0 for the rubric's "
+        "safety gate; as `c2t label --judge-option`)",
+    )
+    p.add_argument(
         "--prompt", default="default", help="prompt: default, efficiency, safety, energy"
     )
     p.add_argument("--quiet", action="store_true", help="no progress bars")
@@ -568,6 +584,8 @@ def cmd_pipeline(args: argparse.Namespace) -> int:
     """``c2t pipeline``."""
     from rich.console import Console
 
+    from c2t_reward.cli.reward import parse_judge_options
+
     console = Console() if sys.stdout.isatty() else Console(width=130)
     results = run_pipeline(
         args.out,
@@ -575,6 +593,7 @@ def cmd_pipeline(args: argparse.Namespace) -> int:
         budget=args.budget,
         seed=args.seed,
         judge=args.judge,
+        judge_options=parse_judge_options(args.judge_option),
         prompt=args.prompt,
         progress=not args.quiet,
         log=console.print,

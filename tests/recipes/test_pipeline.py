@@ -67,6 +67,27 @@ def test_scorer_stages_say_which_stages_they_computed(pipeline_run, tmp_path):
     assert fresh.computed == ("collect", "label", "scorer")
 
 
+def test_judge_options_label_and_fit_afresh(pipeline_run, capsys):
+    out, _, _ = pipeline_run
+    quiet = {"budget": "tiny", "progress": False, "log": lambda _: None}
+    gate = scorer_stages(out, judge_options={"ttc_threshold": 1.0}, **quiet)
+    assert gate.computed == ("label", "scorer")  # the records are the default run's
+    assert "ttc_threshold=1," in gate.judge_model_id
+    assert gate.scorer_path != scorer_stages(out, **quiet).scorer_path
+    again = scorer_stages(out, judge_options={"ttc_threshold": 1.0}, **quiet)
+    assert again.computed == () and again.scorer_path == gate.scorer_path
+    with pytest.raises(PipelineError, match=r"judge_options of the rubric judge: .*nope"):
+        scorer_stages(out, judge_options={"nope": 1}, **quiet)
+    from c2t_reward.prefer.judges.rubric import RubricError
+
+    with pytest.raises(RubricError, match="ttc_threshold"):
+        scorer_stages(out, judge_options={"ttc_threshold": -1.0}, **quiet)
+    from recipes.pipeline import main
+
+    assert main(["--out", str(out), "--budget", "tiny", "--judge-option", "nope"]) == 2
+    assert "--judge-option: expected KEY=VALUE, got 'nope'" in capsys.readouterr().err
+
+
 def test_bad_budget_is_a_clear_error(tmp_path):
     with pytest.raises(PipelineError, match="--budget"):
         run_pipeline(tmp_path, budget="huge", progress=False, log=lambda _: None)
