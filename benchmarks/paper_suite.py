@@ -560,7 +560,8 @@ def suite_main(r: Runner, seeds: tuple[int, ...]) -> SuiteResult:
 def suite_scale(r: Runner, seeds: tuple[int, ...]) -> SuiteResult:
     """Table main_ny: MAPPO (and Advanced-CoLight) on the large networks, plus zero-shot."""
     body, rows = [], []
-    header = ["scenario", "method", "ATT (s)", "AQL", "AWT (s)", "TTC P10 (s)", "paper ATT/AQL/AWT"]
+    keys = ("att", "aql", "awt", "ttc_p10", "harsh_brakes_per_km", "oscillation")
+    header = ["scenario", "method", *(HEAD[k] for k in keys), "paper ATT/AQL/AWT"]
     source = r.scenarios.main[0]
     src_scorer = r.scorer(source)
     zero = {
@@ -589,11 +590,11 @@ def suite_scale(r: Runner, seeds: tuple[int, ...]) -> SuiteResult:
             errors = [run["error"] for run in runs if "error" in run]
             paper = PAPER_SCALE.get(label)
             if errors:
-                cells = ["n/a", "n/a", "n/a", "n/a"]
+                cells = ["n/a"] * len(keys)
                 label = f"{label} ({errors[0]})"
             else:
-                v = _rows_mean(runs)
-                cells = [_cell(v["att"]), _cell(v["aql"]), _cell(v["awt"]), _cell(v["ttc_p10"])]
+                v = _rows_mean(runs, keys)
+                cells = [_cell(v[k]) for k in keys]
             paper_cell = " / ".join(f"{x:g}" for x in paper) if paper else ""
             body.append([scenario, label, *cells, paper_cell])
             rows.append({"scenario": scenario, "method": label, "runs": runs, "paper": paper})

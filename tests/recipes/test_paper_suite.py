@@ -74,6 +74,14 @@ def test_every_suite_writes_its_tables_and_figures(quick):
     assert sorted(set(_column(stress, 0))) == ["grid_3x4_24h (1800 s)", "grid_3x4_surge (1500 s)"]
     assert _column(stress, 1)[:4] == ["FixedTime", "MaxPressure", "MAPPO ext", "MAPPO c2t"]
     scale = results["scale"].tables[0]
+    assert _header(scale)[2:-1] == [
+        "ATT (s)",
+        "AQL",
+        "AWT (s)",
+        "TTC P10 (s)",
+        "harsh/km",
+        "oscillation",
+    ]
     assert set(_column(scale, 0)) == {"grid_4x4"}
     assert [m.split(" (")[0] for m in _column(scale, 1)] == [
         "MaxPressure",
