@@ -420,6 +420,83 @@ def make_loss(policy, critic, env, algo: AlgoConfig | DictConfig):
 
 
 # ----------------------------------------------------------------------------- evaluation
+@dataclass
+class LoadedPolicy:
+    """A trained policy rebuilt from its checkpoint (:func:`load_policy`)."""
+
+    policy: Any  # the actor (TorchRL module), eval mode
+    cfg: DictConfig  # the checkpoint's config, one env copy
+    ckpt: dict  # the loaded checkpoint
+    mix: Any  # the C2T reward's mix with the checkpoint's statistics, frozen (None: other reward)
+
+
+def load_policy(
+    checkpoint: str | Path,
+    *,
+    scenario: str | None = None,
+    seconds: float | None = None,
+    option: str = "checkpoint",
+) -> LoadedPolicy:
+    """The trained policy of a recipe ``checkpoint.pt`` (its weights loaded, in eval mode),
+    rebuilt for its own scenario or ``scenario`` (the actor is shared over agents, so another
+    number of signals is fine when the observations have the same size).
+
+    Args:
+        checkpoint: A ``checkpoint.pt`` written by :func:`train`.
+        scenario: Another scenario than the checkpoint's.
+        seconds: Another episode length than the checkpoint's ``env.horizon``.
+        option: The name of the option the path came from, for the error messages.
+
+    Returns:
+        The policy, the checkpoint's config (one env copy, with the scenario and horizon asked
+        for), the loaded checkpoint, and the C2T reward's mix (``None`` for another reward)
+        with the checkpoint's statistics, frozen.
+
+    Raises:
+        RecipeError: No such file, or not a readable recipe checkpoint.
+    """
+    path = Path(checkpoint)
+    if not path.is_file():
+        raise RecipeError(f"{option}: no checkpoint at {path}")
+    try:
+        ckpt = torch.load(path, weights_only=False)
+    except Exception as exc:  # torch raises anything from pickle/zip errors to EOFError
+        raise RecipeError(f"{option} {path}: not a readable checkpoint ({exc})") from None
+    if not isinstance(ckpt, dict) or "policy" not in ckpt or "config" not in ckpt:
+        raise RecipeError(f"{option} {path}: not a C2T recipe checkpoint (no policy or config)")
+    cfg = OmegaConf.create(ckpt["config"])
+    cfg.env.num_envs = 1
+    if seconds is not None:
+        cfg.env.horizon = float(seconds)
+    if scenario is not None:
+        cfg.env.scenario = scenario
+    env, mix = make_env(cfg, seed=0)
+    policy = make_policy(env, cfg.algo)
+    env.close()
+    policy.load_state_dict(ckpt["policy"])
+    policy.eval()
+    if mix is not None:
+        if ckpt.get("wrapper") is not None:
+            mix.load_state_dict(ckpt["wrapper"])
+        mix.freeze()
+    return LoadedPolicy(policy, cfg, ckpt, mix)
+
+
+def policy_actor(policy):
+    """``act(obs) -> actions``: the policy's argmax actions for a batch of observations
+    (``float32[n_agents, obs_dim]``), as :meth:`VectorTrafficEnv.run_episodes` takes them."""
+    from tensordict import TensorDict
+    from torchrl.envs.utils import ExplorationType, set_exploration_type
+
+    @torch.no_grad()
+    def act(obs: np.ndarray) -> np.ndarray:
+        td = TensorDict({(GROUP, "observation"): torch.from_numpy(obs)}, batch_size=[len(obs)])
+        with set_exploration_type(ExplorationType.DETERMINISTIC):
+            return policy(td)[GROUP, "action"].numpy()
+
+    return act
+
+
 @torch.no_grad()
 def evaluate_policy(
     policy,
@@ -435,18 +512,9 @@ def evaluate_policy(
 
     ``with_series``: also ``series``, the episode over time (:class:`EpisodeSeries`: the
     safety mask's activation rate, queue and ATT so far per ``series_bin_s`` seconds)."""
-    from tensordict import TensorDict
-    from torchrl.envs.utils import ExplorationType, set_exploration_type
-
     vec = make_vector_env(cfg.env, seeds=seeds, scenario=scenario)
-
-    def act(obs: np.ndarray) -> np.ndarray:
-        td = TensorDict({(GROUP, "observation"): torch.from_numpy(obs)}, batch_size=[len(obs)])
-        with set_exploration_type(ExplorationType.DETERMINISTIC):
-            return policy(td)[GROUP, "action"].numpy()
-
     series = EpisodeSeries(vec, cfg) if with_series else None
-    out = _mean_metrics(vec.run_episodes(act, series))
+    out = _mean_metrics(vec.run_episodes(policy_actor(policy), series))
     if series is not None:
         out["series"] = series.result(series_bin_s)
     return out

@@ -103,43 +103,16 @@ def record_policy(
     path = Path(checkpoint)
     if not path.is_file():  # before importing torch: a typo should not take seconds to report
         raise ReplayError(f"--policy: no checkpoint at {path}")
-    import torch
-    from omegaconf import OmegaConf
-    from tensordict import TensorDict
-    from torchrl.envs.utils import ExplorationType, set_exploration_type
+    from recipes.mappo import load_policy, make_vector_env, policy_actor
 
-    from recipes.mappo import GROUP, RecipeError, make_env, make_policy, make_vector_env
-
-    try:
-        ckpt = torch.load(path, weights_only=False)
-    except Exception as exc:  # torch raises anything from pickle/zip errors to EOFError
-        raise RecipeError(f"--policy {path}: not a readable checkpoint ({exc})") from None
-    if not isinstance(ckpt, dict) or "policy" not in ckpt or "config" not in ckpt:
-        raise RecipeError(f"--policy {path}: not a C2T recipe checkpoint (no policy or config)")
-    cfg = OmegaConf.create(ckpt["config"])
-    cfg.env.num_envs = 1
-    if seconds is not None:
-        cfg.env.horizon = float(seconds)
-    if scenario is not None:
-        cfg.env.scenario = scenario
-    env, mix = make_env(cfg, seed=seed)
-    policy = make_policy(env, cfg.algo)
-    policy.load_state_dict(ckpt["policy"])
-    policy.eval()
+    loaded = load_policy(path, scenario=scenario, seconds=seconds, option="--policy")
+    cfg, ckpt = loaded.cfg, loaded.ckpt
     vec = make_vector_env(cfg.env, seeds=[seed])
-    if mix is not None:
-        if ckpt.get("wrapper") is not None:
-            mix.load_state_dict(ckpt["wrapper"])
-        mix.freeze()
-        annotate = stream_annotator(mix, vec.n_agents)
+    if loaded.mix is not None:
+        annotate = stream_annotator(loaded.mix, vec.n_agents)
     else:
         annotate = caption_annotator()
-
-    @torch.no_grad()
-    def act(obs: np.ndarray) -> np.ndarray:
-        td = TensorDict({(GROUP, "observation"): torch.from_numpy(obs)}, batch_size=[len(obs)])
-        with set_exploration_type(ExplorationType.DETERMINISTIC):
-            return policy(td)[GROUP, "action"].numpy()
+    act = policy_actor(loaded.policy)
 
     run = {
         "policy": str(path),

@@ -88,6 +88,51 @@ def test_judge_options_label_and_fit_afresh(pipeline_run, capsys):
     assert "--judge-option: expected KEY=VALUE, got 'nope'" in capsys.readouterr().err
 
 
+def test_reward_diagnostics_on_the_pipelines_files(pipeline_run, tmp_path):
+    """benchmarks/reward_diagnostics.py: the labels re-judged by the rubric agree with the
+    store's, and a checkpoint's episode is its training's final evaluation."""
+    import sys
+
+    sys.path.insert(0, str(Path(__file__).resolve().parents[2] / "benchmarks"))
+    import reward_diagnostics
+
+    from c2t_reward.observe.buffer import ObservationBuffer
+
+    out, results, _ = pipeline_run
+    cache = out / "cache"
+    buffer = next(cache.glob("collect-*/buffer.npz"))
+    labels = next(cache.glob("label-*/labels.npz"))
+    scorer = next(cache.glob("scorer-*/scorer.pt"))
+    ckpts = [next(cache.glob(f"train_{r}-*/checkpoint.pt")) for r in ("ext", "c2t")]
+    path = tmp_path / "diag.json"
+    argv = ["--buffer", str(buffer), "--labels", str(labels), "--scorer", str(scorer)]
+    argv += ["--checkpoint", *map(str, ckpts), "--results", str(path), "--no-write"]
+    assert reward_diagnostics.main(argv) == 0
+    got = json.loads(path.read_text())["rows"][0]
+    ttc = ObservationBuffer.load(buffer).records["ttc_p10"]
+    assert got["records"]["no_closing_pair"] == pytest.approx(np.isnan(ttc).mean())
+    assert got["records"]["ttc_below"] == pytest.approx((ttc < 1.5).mean())
+    assert got["labels"]["decisive"] == results["labels"]["decisive"]
+    assert got["labels"]["rubric_agrees"] == 1.0  # the rubric's own labels, same options
+    assert 0.0 <= got["labels"]["gate_decided"] <= 1.0
+    names = [row["run"] for row in got["policies"]]
+    assert names[0] == "maxpressure" and names[1:] == [
+        f"{c.parent.name} ({r})" for c, r in zip(ckpts, ("ext", "c2t"), strict=True)
+    ]
+    assert got["policies"][0]["att"] == pytest.approx(results["table"]["MaxPressure"]["att"])
+    for row, reward in zip(got["policies"][1:], ("ext", "c2t"), strict=True):
+        assert row["att"] == pytest.approx(results["table"][f"MAPPO {reward}"]["att"])
+        assert np.isfinite(row["r_phi"]) and row["stopped_per_intersection"] >= 0.0
+    # other rubric options re-judge the same labels: with the TTC gate at 0.01 s only red-light
+    # risks still go through the gate, and some labels go the other way
+    argv[argv.index("--results") + 1] = str(tmp_path / "off.json")
+    off_argv = [*argv[:4], "--judge-option", "ttc_threshold=0.01", *argv[-3:]]
+    assert reward_diagnostics.main(off_argv) == 0
+    off = json.loads((tmp_path / "off.json").read_text())["rows"][0]["labels"]
+    assert "ttc_threshold=0.01," in off["model_id"]
+    assert off["gate_decided"] <= got["labels"]["gate_decided"] and off["rubric_agrees"] < 1.0
+
+
 def test_bad_budget_is_a_clear_error(tmp_path):
     with pytest.raises(PipelineError, match="--budget"):
         run_pipeline(tmp_path, budget="huge", progress=False, log=lambda _: None)
