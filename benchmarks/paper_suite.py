@@ -467,17 +467,14 @@ class Runner:
     def _policy(self, run: dict, cfg):
         """The trained policy of ``run`` rebuilt for the env of ``cfg`` (its agents may differ
         in number: MAPPO's actor shares its weights over agents)."""
-        import torch
+        from recipes.mappo import load_policy
 
-        module = importlib.import_module(f"recipes.{run.get('recipe', 'mappo')}")
         key = (run["dir"], cfg.env.scenario)
         if key not in self._policies:
-            env, _ = module.make_env(cfg, seed=0)
-            policy = module.make_policy(env, cfg.algo)
-            env.close()
-            state = torch.load(Path(run["dir"]) / "checkpoint.pt", weights_only=False)
-            policy.load_state_dict(state["policy"])
-            self._policies[key] = policy
+            ckpt = Path(run["dir"]) / "checkpoint.pt"
+            # the reward's statistics are per agent of the training's scenario: not loaded
+            loaded = load_policy(ckpt, scenario=cfg.env.scenario, with_mix=False)
+            self._policies[key] = loaded.policy
         return self._policies[key]
 
 

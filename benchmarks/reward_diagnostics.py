@@ -85,23 +85,16 @@ def episode_records(cfg, act=None, controller: str | None = None, seed: int = 0)
     """One episode on ``cfg.env`` (a policy's ``act`` or a rule-based ``controller``): the
     acting agents' records at every decision, and the episode's ATT."""
     from c2t_env.protocols import get_protocol
-    from recipes.mappo import make_vector_env
+    from recipes.mappo import EpisodeSeries, make_vector_env
 
     vec = make_vector_env(cfg.env, seeds=[seed])
-    parts: list[np.ndarray] = []
-
-    def on_step(step, live: np.ndarray) -> None:
-        acting = step.acting & live[:, None]
-        if acting.any():
-            parts.append(vec.records()[acting])
-
+    series = EpisodeSeries(vec, cfg)  # it keeps the acting agents' records of every step
     if act is None:
         proto = get_protocol(cfg.env.protocol)
-        vec.run_controllers([proto.controller(controller)], on_step)
+        metrics = vec.run_controllers([proto.controller(controller)], series)
     else:
-        vec.run_episodes(act, on_step)
-    att = float(vec.engines[0].average_travel_time())
-    return np.concatenate(parts), att
+        metrics = vec.run_episodes(act, series)
+    return series.records(), float(metrics[0]["att"])
 
 
 def policy_row(name: str, records: np.ndarray, att: float, ttc: float, scorer=None) -> dict:
@@ -194,7 +187,8 @@ def run(args: argparse.Namespace) -> dict:
     scorer = Scorer.load(args.scorer) if args.scorer else None
     rows = []
     loaded = [
-        load_policy(c, seconds=args.seconds, option="--checkpoint") for c in args.checkpoint or []
+        load_policy(c, seconds=args.seconds, option="--checkpoint", with_mix=False)
+        for c in args.checkpoint or []
     ]
     if loaded and args.controller:
         recs, att = episode_records(loaded[0].cfg, controller=args.controller, seed=args.seed)

@@ -427,7 +427,7 @@ class LoadedPolicy:
     policy: Any  # the actor (TorchRL module), eval mode
     cfg: DictConfig  # the checkpoint's config, one env copy
     ckpt: dict  # the loaded checkpoint
-    mix: Any  # the C2T reward's mix with the checkpoint's statistics, frozen (None: other reward)
+    mix: Any  # the C2T reward's mix, checkpoint's statistics, frozen (None: other reward/not asked)
 
 
 def load_policy(
@@ -436,6 +436,7 @@ def load_policy(
     scenario: str | None = None,
     seconds: float | None = None,
     option: str = "checkpoint",
+    with_mix: bool = True,
 ) -> LoadedPolicy:
     """The trained policy of a recipe ``checkpoint.pt`` (its weights loaded, in eval mode),
     rebuilt for its own scenario or ``scenario`` (the actor is shared over agents, so another
@@ -446,11 +447,13 @@ def load_policy(
         scenario: Another scenario than the checkpoint's.
         seconds: Another episode length than the checkpoint's ``env.horizon``.
         option: The name of the option the path came from, for the error messages.
+        with_mix: Also rebuild the C2T reward's mix with the checkpoint's statistics (they
+            are per TLC agent: the scenario must have the checkpoint's agents).
 
     Returns:
         The policy, the checkpoint's config (one env copy, with the scenario and horizon asked
-        for), the loaded checkpoint, and the C2T reward's mix (``None`` for another reward)
-        with the checkpoint's statistics, frozen.
+        for), the loaded checkpoint, and the C2T reward's mix (``None`` for another reward or
+        without ``with_mix``) with the checkpoint's statistics, frozen.
 
     Raises:
         RecipeError: No such file, or not a readable recipe checkpoint.
@@ -475,7 +478,9 @@ def load_policy(
     env.close()
     policy.load_state_dict(ckpt["policy"])
     policy.eval()
-    if mix is not None:
+    if not with_mix:
+        mix = None
+    elif mix is not None:
         if ckpt.get("wrapper") is not None:
             mix.load_state_dict(ckpt["wrapper"])
         mix.freeze()
@@ -580,6 +585,11 @@ class EpisodeSeries:
             self._att_time.append(float(engine.time))
             self._att.append(float(engine.average_travel_time()))
 
+    def records(self) -> np.ndarray:
+        """The acting agents' records so far, in step order (one per (intersection, decision)
+        of the copies in their first episode)."""
+        return np.concatenate(self._records) if self._records else self.vec.records()[:0, 0]
+
     def result(self, bin_s: float | None = 60.0) -> dict[str, list]:
         """``time`` (bin ends, s), ``mask_rate`` (fraction of the bin's (intersection,
         decision) pairs with an active mask), ``decisions`` (pairs per bin), ``queue`` (mean
@@ -587,7 +597,7 @@ class EpisodeSeries:
         over the copies' steps in the bin), as lists; NaN where a bin has none."""
         from c2t_reward.shape.mask_rate import binned_mean, mask_activation_series, time_bins
 
-        records = np.concatenate(self._records) if self._records else self.vec.records()[:0, 0]
+        records = self.records()
         out = mask_activation_series(
             records,
             mask=self.mask,

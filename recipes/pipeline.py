@@ -298,10 +298,10 @@ def run_pipeline(
     budget: str | Budget = "demo",
     seed: int = 0,
     judge: str = "rubric",
+    judge_options: dict[str, Any] | None = None,
     prompt: str = "default",
     progress: bool = True,
     log=print,
-    judge_options: dict[str, Any] | None = None,
 ) -> dict:
     """Run (or resume) the whole pipeline; returns the results written to ``results.json``."""
     from c2t_reward.observe.collect import c2t_version
