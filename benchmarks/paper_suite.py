@@ -50,6 +50,11 @@ scale and as the transfer target) with 5-minute episodes, 2 iterations and a tin
 whole suite in minutes, for tests. ``--budget paper`` is the real one (hours per suite on two
 cores); run seeds of one suite in separate processes if there are cores to spare (they share the
 cache).
+
+``--combine-with benchmarks/results`` adds a stored run's seeds to this one's (main and curves):
+``--seeds 0 3 4`` beside a stored run of seeds 0-2 trains 3 and 4, retrains 0 and shows seeds 0-4,
+but only if seed 0 and every controller come out identical to the stored runs (else this code
+no longer reproduces them and it stops, naming the row, seed and metric that differ).
 """
 
 from __future__ import annotations
@@ -65,7 +70,7 @@ from dataclasses import asdict, dataclass, field, replace
 from pathlib import Path
 from typing import Any
 
-from _common import HERE, append_block, mean_std, replace_section, run_meta, write_results
+from _common import HERE, _plain, append_block, mean_std, replace_section, run_meta, write_results
 
 ROOT = HERE.parent
 SUITES = ("main", "scale", "transfer", "stress", "ablation", "captions", "curves")
@@ -295,6 +300,9 @@ class Runner:
     main_scenarios: tuple[str, ...] | None = None  # in place of the budget's main scenarios
     scale_scenarios: tuple[str, ...] | None = None  # in place of the budget's scale scenarios
     ablation_scenario: str | None = None  # in place of the budget's ablation scenario
+    # take trainings from the cache only: one not there has None for its eval and history
+    # (how --combine-with finds which stored runs this code has also run)
+    peek: bool = False
     runs: list[RunLog] = field(default_factory=list)
 
     def __post_init__(self) -> None:
@@ -332,6 +340,8 @@ class Runner:
             info = stage.info()
             self.runs.append(RunLog(kind, name, float(info.get("seconds", 0.0)), True))
             return info
+        if self.peek and kind == "train":
+            return {"eval": None, "history": None}
         self.log(f"[{kind}] {name}")
         t = time.perf_counter()
         stage.dir.mkdir(parents=True, exist_ok=True)
@@ -522,8 +532,13 @@ def _c2t(scorer) -> list[str]:
 
 def suite_main(r: Runner, seeds: tuple[int, ...]) -> SuiteResult:
     """Table main_jh: every method on every main scenario, mean +- std over seeds."""
-    body, rows = [], []
-    header = ["scenario", "method", *(HEAD[k] for k in METRICS), "paper ATT / AQL / AWT"]
+    return render_main(r, rows_main(r, seeds), seeds)
+
+
+def rows_main(r: Runner, seeds: tuple[int, ...]) -> list[dict]:
+    """The main suite's rows, ``{scenario, method, runs, paper}``: ``runs`` one evaluation
+    per seed (one in all for a controller)."""
+    rows = []
     for scenario in r.scenarios.main:
         scorer = r.scorer(scenario)
         methods: dict[str, list[dict]] = {}
@@ -538,19 +553,28 @@ def suite_main(r: Runner, seeds: tuple[int, ...]) -> SuiteResult:
         methods["MAPPO ext"] = [r.train(scenario, s, ["reward=ext"])["eval"] for s in seeds]
         methods["MAPPO c2t"] = [r.train(scenario, s, _c2t(scorer))["eval"] for s in seeds]
         for label, runs in methods.items():
-            values = _rows_mean(runs)
             paper = PAPER_MAIN.get(scenario, {}).get(
                 {"MAPPO ext": "ext", "MAPPO c2t": "c2t"}.get(label, "")
             )
-            body.append(
-                [
-                    scenario,
-                    label,
-                    *(_cell(values[k]) for k in METRICS),
-                    " / ".join(f"{v:g}" for v in paper) if paper else "",
-                ]
-            )
             rows.append({"scenario": scenario, "method": label, "runs": runs, "paper": paper})
+    return rows
+
+
+def render_main(r: Runner, rows: list[dict], seeds: tuple[int, ...]) -> SuiteResult:
+    """The main suite's table from its rows (``{scenario, method, runs, paper}``)."""
+    header = ["scenario", "method", *(HEAD[k] for k in METRICS), "paper ATT / AQL / AWT"]
+    body = []
+    for row in rows:
+        values = _rows_mean(row["runs"])
+        paper = row["paper"]
+        body.append(
+            [
+                row["scenario"],
+                row["method"],
+                *(_cell(values[k]) for k in METRICS),
+                " / ".join(f"{v:g}" for v in paper) if paper else "",
+            ]
+        )
     return SuiteResult("main", [_table(header, body)], rows)
 
 
@@ -912,18 +936,39 @@ def suite_captions(r: Runner, seeds: tuple[int, ...]) -> SuiteResult:
 
 def suite_curves(r: Runner, seeds: tuple[int, ...]) -> SuiteResult:
     """Figure curves: ATT and TTC P10 against frames for ext and c2t (the main suite's runs)."""
-    body, rows, figures = [], [], []
+    return render_curves(r, rows_curves(r, seeds), seeds)
+
+
+def rows_curves(r: Runner, seeds: tuple[int, ...]) -> list[dict]:
+    """The curves suite's rows, ``{scenario, reward, points}``: ``points`` the evaluations
+    during training of each seed."""
+    rows = []
     for scenario in r.scenarios.main:
         scorer = r.scorer(scenario)
         curves = {
             "ext": [r.train(scenario, s, ["reward=ext"])["history"] for s in seeds],
             "c2t": [r.train(scenario, s, _c2t(scorer))["history"] for s in seeds],
         }
+        for reward, histories in curves.items():
+            points = [
+                None if hist is None else [h for h in hist if h.get("eval/att") is not None]
+                for hist in histories  # None: a training :attr:`Runner.peek` did not find
+            ]
+            rows.append({"scenario": scenario, "reward": reward, "points": points})
+    return rows
+
+
+def render_curves(r: Runner, rows: list[dict], seeds: tuple[int, ...]) -> SuiteResult:
+    """The curves suite's table and a figure per scenario from its rows (``{scenario, reward,
+    points}``, ``points`` a list of evaluations per seed)."""
+    body, figures = [], []
+    scenarios = list(dict.fromkeys(row["scenario"] for row in rows))
+    for scenario in scenarios:
+        curves = {row["reward"]: row["points"] for row in rows if row["scenario"] == scenario}
         figure = r.out / f"curves_{scenario}.png"
         plot_curves(curves, figure, f"{scenario}: evaluation during training ({_n_seeds(seeds)})")
         figures.append(figure)
-        for reward, histories in curves.items():
-            points = [[h for h in hist if h.get("eval/att") is not None] for hist in histories]
+        for reward, points in curves.items():
             last = [p[-1] for p in points if p]
             body.append(
                 [
@@ -934,7 +979,6 @@ def suite_curves(r: Runner, seeds: tuple[int, ...]) -> SuiteResult:
                     _cell([x.get("eval/ttc_p10") for x in last]),
                 ]
             )
-            rows.append({"scenario": scenario, "reward": reward, "points": points})
     header = ["scenario", "reward", "evaluations", "final ATT (s)", "final TTC P10 (s)"]
     return SuiteResult("curves", [_table(header, body)], rows, figures)
 
@@ -948,6 +992,193 @@ SUITE_FUNCS = {
     "captions": suite_captions,
     "curves": suite_curves,
 }
+
+
+# ----------------------------------------------------------------------------- stored seeds
+#: Suites whose rows hold one run per training seed, so that a stored run of the suite can add
+#: its seeds to this one's (``--combine-with``): what names a row, where its per-seed runs are,
+#: which keys of a run must agree, the suite's rows and its renderer from them.
+#: A row is seed-free where the last entry says so: one run whatever the seeds (a controller).
+COMBINABLE = {
+    "main": (
+        ("scenario", "method"),
+        "runs",
+        None,
+        rows_main,
+        render_main,
+        lambda row: row["method"] in CONTROLLERS,
+    ),
+    "curves": (
+        ("scenario", "reward"),
+        "points",
+        ("frames", "eval/"),
+        rows_curves,
+        render_curves,
+        lambda row: False,
+    ),
+}
+
+
+@dataclass
+class StoredRun:
+    """A suite's earlier run (its results JSON), whose seeds are added to this run's."""
+
+    path: Path
+    data: dict
+
+    @classmethod
+    def find(cls, where: Path, key: str, r: Runner, suite: str) -> StoredRun:
+        """``where``'s results of suite ``key`` (``paper_suite_<key>.json`` in a results folder,
+        or ``<key>.json`` in a suite's ``--out``), refused unless it is the same suite at the same
+        budget; nothing is run before this is known."""
+        if suite not in COMBINABLE:
+            raise SuiteError(
+                f"--combine-with: suite {suite} has no per-seed runs to combine; it works for "
+                f"{', '.join(COMBINABLE)}"
+            )
+        names = [f"paper_suite_{key}.json", f"{key}.json"] if where.is_dir() else [where.name]
+        folder = where if where.is_dir() else where.parent
+        path = next((folder / n for n in names if (folder / n).is_file()), None)
+        if path is None:
+            raise SuiteError(f"--combine-with: no {' or '.join(names)} in {folder}")
+        try:
+            data = json.loads(path.read_text())
+        except json.JSONDecodeError as exc:
+            raise SuiteError(f"--combine-with: {path} is not JSON ({exc})") from exc
+        ours = json.loads(json.dumps(asdict(r.budget)))
+        for field_name, want in (
+            ("suite", suite),
+            ("budget", r.budget_name),
+            ("budget_settings", ours),
+        ):
+            if data.get(field_name) != want:
+                raise SuiteError(
+                    f"--combine-with: {path} field {field_name!r} is {data.get(field_name)!r}, "
+                    f"expected {want!r} (only runs of the same suite and budget combine)"
+                )
+        if not isinstance(data.get("seeds"), list) or not isinstance(data.get("rows"), list):
+            raise SuiteError(f"--combine-with: {path} lacks the 'seeds' and 'rows' lists")
+        return cls(path, data)
+
+    @property
+    def seeds(self) -> tuple[int, ...]:
+        """The stored run's training seeds."""
+        return tuple(int(x) for x in self.data["seeds"])
+
+    def check(self, suite: str, rows: list[dict], seeds: tuple[int, ...]) -> dict[str, int]:
+        """Refuse unless every run of ``rows`` (this code's, at ``seeds``; a None run is one
+        :attr:`Runner.peek` did not find) equals the stored run of the same row and seed: the
+        seed-free controllers' evaluations, and each training at a seed both hold. Returns how
+        many of each were compared."""
+        ident, runs_key, compared, _, _, seed_free = COMBINABLE[suite]
+        stored = {tuple(row.get(k) for k in ident): row for row in self.data["rows"]}
+        checked = {"seed-free": 0, "trained": 0}
+        for row in rows:
+            name = tuple(row[k] for k in ident)
+            label = " ".join(map(str, name))
+            if name not in stored:
+                raise SuiteError(f"--combine-with: {self.path} has no row {label}")
+            mine, other = row[runs_key], stored[name][runs_key]
+            if seed_free(row):  # one run whatever the seeds: both must be that run
+                if len(mine) != 1 or len(other) != 1:
+                    raise SuiteError(
+                        f"--combine-with: {label} should hold one seed-free run, but holds "
+                        f"{len(mine)} here and {len(other)} in {self.path}"
+                    )
+                self._agree(label, "(seed-free)", mine[0], other[0], compared)
+                checked["seed-free"] += 1
+                continue
+            if len(other) != len(self.seeds):
+                raise SuiteError(
+                    f"--combine-with: {label} in {self.path} holds {len(other)} runs for its "
+                    f"{len(self.seeds)} seeds {list(self.seeds)}"
+                )
+            theirs = dict(zip(self.seeds, other, strict=True))
+            for seed, run in zip(seeds, mine, strict=True):
+                if run is not None and seed in theirs:
+                    self._agree(label, f"seed {seed}", run, theirs[seed], compared)
+                    checked["trained"] += 1
+        return checked
+
+    def combine(
+        self, suite: str, rows: list[dict], seeds: tuple[int, ...], reproduced: int
+    ) -> tuple[list[dict], tuple[int, ...], dict]:
+        """``rows`` (this run's, at ``seeds``) with the stored seeds added: per row, a run per
+        seed of the union, this run's where it has one. Every run both hold must agree
+        (:meth:`check`), and at least one training must have been compared (here or among
+        the ``reproduced`` trainings of the stored seeds that the cache holds), or nothing
+        shows that this code still reproduces the stored runs. Returns the rows, the seeds
+        and what was combined (for the results' metadata)."""
+        ident, runs_key, _, _, _, seed_free = COMBINABLE[suite]
+        checked = self.check(suite, rows, seeds)
+        checked["trained"] += reproduced
+        if not checked["trained"]:
+            raise self.unchecked(suite)
+        stored = {tuple(row.get(k) for k in ident): row for row in self.data["rows"]}
+        union = tuple(sorted(set(seeds) | set(self.seeds)))
+        out = []
+        for row in rows:
+            name = tuple(row[k] for k in ident)
+            if seed_free(row):
+                out.append(row)
+                continue
+            by_seed = dict(zip(self.seeds, stored[name][runs_key], strict=True))
+            by_seed.update(zip(seeds, row[runs_key], strict=True))
+            out.append({**row, runs_key: [by_seed[s] for s in union]})
+        ours = {tuple(row[k] for k in ident) for row in rows}
+        info = {
+            "file": str(self.path),
+            "commit": self.data.get("commit"),
+            "code": self.data.get("code"),
+            "seeds": list(self.seeds),
+            "runs_checked": checked,
+            "stored_rows_left_out": [" ".join(map(str, n)) for n in stored if n not in ours],
+        }
+        return out, union, info
+
+    def unchecked(self, suite: str) -> SuiteError:
+        """The refusal of a combination that no training of the stored seeds checks."""
+        return SuiteError(
+            f"--combine-with: none of the trainings of {self.path} (seeds {list(self.seeds)}) "
+            f"has been rerun by this code, so nothing shows that it reproduces them; add one of "
+            f"those seeds to --seeds, or train one beforehand into the same --out (e.g. --suite "
+            f"{suite} --main-scenarios <one scenario> --seeds {self.seeds[0]})"
+        )
+
+    def _agree(self, label: str, which: str, mine: Any, theirs: Any, compared) -> None:
+        """Refuse unless this run's ``mine`` equals the stored ``theirs`` (a run's metrics, or
+        a learning curve's evaluations: ``compared`` names the keys, by exact name or prefix;
+        all keys where None)."""
+        mine = json.loads(json.dumps(mine, default=_plain))  # as the stored file holds it
+
+        def kept(run: Any) -> Any:
+            if isinstance(run, list):
+                return [kept(x) for x in run]
+            if compared is None or not isinstance(run, dict):
+                return run
+            return {k: v for k, v in run.items() if any(k.startswith(c) for c in compared)}
+
+        a, b = kept(mine), kept(theirs)
+        if a == b:
+            return
+        if isinstance(a, list) and isinstance(b, list) and len(a) == len(b):
+            at = next(i for i, (x, y) in enumerate(zip(a, b, strict=True)) if x != y)
+            a, b, which = a[at], b[at], f"{which}, evaluation {at}"
+        diff = (
+            sorted(k for k in set(a) | set(b) if a.get(k) != b.get(k))
+            if (isinstance(a, dict) and isinstance(b, dict))
+            else []
+        )
+        shown = (
+            f"{diff[0]} is {a.get(diff[0])!r} here but {b.get(diff[0])!r} there"
+            if diff
+            else "they differ"
+        )
+        raise SuiteError(
+            f"--combine-with: {label} {which}: {shown} ({self.path}, commit "
+            f"{self.data.get('commit')}); this code does not reproduce the stored runs, so they "
+            f"cannot be combined"
+        )
 
 
 # ----------------------------------------------------------------------------- figures
@@ -1093,9 +1324,12 @@ def run_suites(
     main_scenarios: tuple[str, ...] | None = None,
     scale_scenarios: tuple[str, ...] | None = None,
     ablation_scenario: str | None = None,
+    combine_with: str | Path | None = None,
     log=print,
 ) -> dict[str, SuiteResult]:
-    """Run the named suites (``all`` for every one) and write their tables; returns them."""
+    """Run the named suites (``all`` for every one) and write their tables; returns them.
+    With ``combine_with`` (a results folder, a suite's ``--out`` or a results JSON), the stored
+    run of each suite adds its seeds to this run's (:meth:`StoredRun.combine`)."""
     if "all" in suites:
         suites = list(SUITES)
     bad = [s for s in suites if s not in SUITE_FUNCS]
@@ -1130,11 +1364,30 @@ def run_suites(
         ablation_scenario=ablation_scenario,
     )
     seeds = tuple(seeds) if seeds else runner.budget.seeds
+    stored, reproduced = {}, {}
+    if combine_with is not None:  # every stored run is found and checked before anything trains
+        where = Path(combine_with)
+        if not where.exists():
+            raise SuiteError(f"--combine-with: {where} does not exist")
+        peek = replace(runner, peek=True, runs=[])  # the stored seeds' runs the cache holds
+        for name in suites:
+            stored[name] = StoredRun.find(where, runner.key(name), runner, name)
+            others = tuple(x for x in stored[name].seeds if x not in seeds)  # not rerun here
+            found = COMBINABLE[name][3](peek, others) if others else []
+            reproduced[name] = stored[name].check(name, found, others)["trained"]
+            if not reproduced[name] and not set(stored[name].seeds) & set(seeds):
+                raise stored[name].unchecked(name)
     results = {}
     for name in suites:
         t0 = time.perf_counter()
         first = len(runner.runs)
         result = SUITE_FUNCS[name](runner, seeds)
+        shown_seeds, combined = seeds, {}
+        if name in stored:
+            rows, shown_seeds, combined = stored[name].combine(
+                name, result.rows, seeds, reproduced[name]
+            )
+            result = COMBINABLE[name][4](runner, rows, shown_seeds)
         wall = time.perf_counter() - t0
         runs = runner.runs[first:]
         key = runner.key(name)  # the suite's name, or its name and scenarios off the default
@@ -1143,10 +1396,20 @@ def run_suites(
             scenarios=getattr(runner.scenarios, SUITE_SCENARIOS[name]),
             budget=budget,
             budget_settings=asdict(runner.budget),
-            seeds=list(seeds),
+            seeds=list(shown_seeds),
             wall_seconds=round(wall, 1),
             code=runner.code_all,
+            **({"combined_with": combined} if combined else {}),
         )
+        stored_note = ""
+        if combined:
+            n_trained = combined["runs_checked"]["trained"]
+            stored_note = (
+                f"; seeds {', '.join(map(str, combined['seeds']))} from commit "
+                f"{combined['commit']} ({Path(combined['file']).name}), after {n_trained} of its "
+                f"training{'s' if n_trained != 1 else ''} and "
+                f"{combined['runs_checked']['seed-free']} controller runs came out identical here"
+            )
         timing = _table(
             ["run", "kind", "wall (s)", "from the cache"],
             [[x.name, x.kind, f"{x.seconds:.1f}", "yes" if x.cached else "no"] for x in runs],
@@ -1154,23 +1417,25 @@ def run_suites(
         tables = [*result.tables, timing]
         text = "\n\n".join("\n".join(t) for t in tables)
         (out / f"{key}.md").write_text(
-            f"# {key} (budget {budget}, seeds {list(seeds)})\n\n{text}\n"
+            f"# {key} (budget {budget}, seeds {list(shown_seeds)}{stored_note})\n\n{text}\n"
         )
         payload = {**meta, "rows": result.rows, "runs": [asdict(x) for x in runs]}
-        (out / f"{key}.json").write_text(json.dumps(payload, indent=2, default=str))
+        (out / f"{key}.json").write_text(json.dumps(payload, indent=2, default=_plain))
         log(f"\n== {key}: {wall:.0f} s; {out / (key + '.md')}\n{text}")
         if write:
             write_results(f"paper_suite_{key}", meta, result.rows)
             note = f"paper_suite --suite {name} --budget {budget}, seeds {list(seeds)}"
             if key != name:
                 note += f", scenarios {meta['scenarios']}"
+            note += stored_note.replace("; seeds", "; with seeds")
             append_block(f"paper_suite {key}", meta, tables, note)
             if budget == "paper":
                 spent = sum(x.seconds for x in runs)  # cached runs count their first time
                 caption = (
                     f"*{meta['date'][:10]}, commit {meta['commit']}, budget {budget}, seeds "
-                    f"{', '.join(map(str, seeds))}; its runs took {spent / 60:.0f} min of wall "
-                    f"time on {meta['cpus']} cores (each run's: `benchmarks/RESULTS.md`).*"
+                    f"{', '.join(map(str, shown_seeds))}{stored_note}; this run's runs took "
+                    f"{spent / 60:.0f} min of wall time on {meta['cpus']} cores (each run's: "
+                    f"`benchmarks/RESULTS.md`).*"
                 )
                 update_readme(result, caption, key=key)
         results[name] = result
@@ -1215,6 +1480,14 @@ def main(argv: list[str] | None = None) -> int:
     parser.add_argument(
         "--no-rl-baselines", action="store_true", help="leave out recipes.dqn's baselines"
     )
+    parser.add_argument(
+        "--combine-with",
+        metavar="PATH",
+        help="add the seeds of a stored run of the suite (main, curves) to this run's: a "
+        "results folder (benchmarks/results holds paper_suite_<suite>.json), a suite's --out or "
+        "a results JSON; refused unless the same budget and the seeds in common (at least one) "
+        "and the controllers reproduce the stored runs exactly",
+    )
     args = parser.parse_args(argv)
     try:
         run_suites(
@@ -1228,6 +1501,7 @@ def main(argv: list[str] | None = None) -> int:
             main_scenarios=tuple(args.main_scenarios) if args.main_scenarios else None,
             scale_scenarios=tuple(args.scale_scenarios) if args.scale_scenarios else None,
             ablation_scenario=args.ablation_scenario,
+            combine_with=args.combine_with,
         )
     except SuiteError as exc:
         parser.error(str(exc))

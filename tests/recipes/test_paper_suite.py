@@ -4,6 +4,8 @@ rerun takes every run from the cache."""
 from __future__ import annotations
 
 import json
+import re
+import shutil
 import sys
 from pathlib import Path
 
@@ -263,3 +265,149 @@ def test_the_readme_has_a_section_for_every_suite():
     for name in paper_suite.SUITES:
         begin, end = paper_suite.readme_markers(name)
         assert 0 <= text.find(begin) < text.find(end), name
+
+
+# ----------------------------------------------------------------------------- --combine-with
+@pytest.fixture(scope="module")
+def stored(quick, tmp_path_factory):
+    """A stored main + curves run at seeds 0 and 1 (no RL baselines) in its own ``--out`` (a
+    copy of the quick suite's, whose seed-0 runs it takes from the cache), its results JSONs
+    copied to a results folder as ``--write`` names them."""
+    root = tmp_path_factory.mktemp("combine")
+    out = root / "out"
+    shutil.copytree(quick[0], out)
+    first = paper_suite.run_suites(
+        ["main", "curves"],
+        budget="quick",
+        out=out,
+        seeds=(0, 1),
+        write=False,
+        rl_baselines=False,
+        log=lambda m: None,
+    )
+    store = root / "results"
+    store.mkdir()
+    for key in ("main", "curves"):
+        shutil.copy(out / f"{key}.json", store / f"paper_suite_{key}.json")
+    return out, store, first
+
+
+def _combine(out, store, seeds=(1,), suites=("main", "curves")):
+    return paper_suite.run_suites(
+        list(suites),
+        budget="quick",
+        out=out,
+        seeds=seeds,
+        write=False,
+        rl_baselines=False,
+        combine_with=store,
+        log=lambda m: None,
+    )
+
+
+def _tamper(store, key: str, method: str, index: int, metric: str, factor: float) -> Path:
+    path = store / f"paper_suite_{key}.json"
+    data = json.loads(path.read_text())
+    row = next(r for r in data["rows"] if r.get("method", r.get("reward")) == method)
+    row["runs"][index][metric] *= factor
+    path.write_text(json.dumps(data))
+    return path
+
+
+def test_a_stored_runs_seeds_add_to_this_runs(stored):
+    out, store, first = stored
+    again = _combine(out, store)  # seed 1 here, seed 0 only from the store
+    assert again["main"].tables == first["main"].tables
+    assert again["curves"].tables == first["curves"].tables
+    for key in ("main", "curves"):
+        data = json.loads((out / f"{key}.json").read_text())
+        assert data["seeds"] == [0, 1]
+        assert data["combined_with"]["seeds"] == [0, 1]
+        # ext and c2t at seed 1 here, and at seed 0 found in the cache
+        assert data["combined_with"]["runs_checked"]["trained"] == 4
+        assert "seeds 0, 1 from commit" in (out / f"{key}.md").read_text()
+    checked = json.loads((out / "main.json").read_text())["combined_with"]["runs_checked"]
+    assert checked["seed-free"] == len(paper_suite.CONTROLLERS)
+    # this run's runs only: seed 1's trainings, not seed 0's
+    names = [r["name"] for r in json.loads((out / "main.json").read_text())["runs"]]
+    assert any("seed 1" in n for n in names) and not any("seed 0" in n for n in names)
+
+
+def test_stored_seeds_this_code_has_run_check_a_run_of_new_seeds(stored):
+    out, store, first = stored
+    again = _combine(out, store, seeds=(2,), suites=("main",))  # seeds 0 and 1 in the cache
+    data = json.loads((out / "main.json").read_text())
+    assert data["seeds"] == [0, 1, 2]
+    assert data["combined_with"]["runs_checked"]["trained"] == 4  # ext and c2t, seeds 0 and 1
+    ext = next(r for r in again["main"].rows if r["method"] == "MAPPO ext")
+    before = next(r for r in first["main"].rows if r["method"] == "MAPPO ext")
+    assert len(ext["runs"]) == 3 and ext["runs"][:2] == before["runs"]
+    assert ext["runs"][2] != ext["runs"][0]  # seed 2's own training
+
+
+def _without_seed(out, seed: int, to: Path) -> Path:
+    """A copy of the suite folder ``out`` whose cache lacks the trainings of ``seed``."""
+    shutil.copytree(out, to)
+    for done in to.glob("cache/train-*/done.json"):
+        if f"experiment.seed={seed}" in json.loads(done.read_text())["overrides"]:
+            shutil.rmtree(done.parent)
+    return to
+
+
+def test_the_stored_seeds_runs_are_the_ones_shown(stored, tmp_path):
+    out, store, first = stored
+    out = _without_seed(out, 0, tmp_path / "out")  # seed 0 only in the store
+    shutil.copytree(store, tmp_path / "results")
+    _tamper(tmp_path / "results", "main", "MAPPO ext", 0, "att", 2.0)
+    again = _combine(out, tmp_path / "results", suites=("main",))
+    data = json.loads((out / "main.json").read_text())
+    assert data["combined_with"]["runs_checked"]["trained"] == 2  # seed 1's ext and c2t
+    ext = [r for r in again["main"].rows if r["method"] == "MAPPO ext"]
+    before = [r for r in first["main"].rows if r["method"] == "MAPPO ext"]
+    assert ext[0]["runs"][0]["att"] == 2.0 * before[0]["runs"][0]["att"]
+    assert ext[0]["runs"][1] == before[0]["runs"][1]
+    assert again["main"].tables != first["main"].tables
+
+
+def test_a_stored_run_this_code_does_not_reproduce_is_refused(stored, tmp_path):
+    out, store, _ = stored
+    for method, metric, shown in (
+        ("MAPPO ext", "att", "MAPPO ext seed 1: att"),  # a seed both runs hold
+        ("FixedTime", "awt", "FixedTime (seed-free): awt"),
+    ):
+        results = tmp_path / method.replace(" ", "_")
+        shutil.copytree(store, results)
+        index = 1 if method.startswith("MAPPO") else 0
+        path = _tamper(results, "main", method, index, metric, 1.5)
+        with pytest.raises(paper_suite.SuiteError, match=re.escape(shown)) as err:
+            _combine(out, results, suites=("main",))
+        assert str(path) in str(err.value) and "does not reproduce" in str(err.value)
+
+
+def test_a_stored_run_that_cannot_combine_is_refused_before_anything_runs(stored, tmp_path):
+    out, store, _ = stored
+    fresh = tmp_path / "fresh"  # its scorer and controllers cached, no training
+    shutil.copytree(out, fresh, ignore=shutil.ignore_patterns("train-*"))
+    before = sorted((fresh / "cache").iterdir())
+    with pytest.raises(paper_suite.SuiteError, match=r"none of the trainings .* has been rerun"):
+        _combine(fresh, store, seeds=(2,))
+    with pytest.raises(paper_suite.SuiteError, match="ablation has no per-seed runs"):
+        _combine(fresh, store, suites=("ablation",))
+    with pytest.raises(paper_suite.SuiteError, match="does not exist"):
+        _combine(fresh, tmp_path / "nowhere")
+    with pytest.raises(
+        paper_suite.SuiteError, match=re.escape("no paper_suite_main.json or main.json")
+    ):
+        _combine(fresh, tmp_path)
+    other = tmp_path / "other"
+    shutil.copytree(store, other)
+    path = other / "paper_suite_main.json"
+    data = json.loads(path.read_text())
+    data["budget_settings"]["iterations"] += 1
+    path.write_text(json.dumps(data))
+    with pytest.raises(paper_suite.SuiteError, match="field 'budget_settings'"):
+        _combine(fresh, other)
+    path.write_text("{not json")
+    with pytest.raises(paper_suite.SuiteError, match="is not JSON"):
+        _combine(fresh, other)
+    assert sorted((fresh / "cache").iterdir()) == before  # nothing trained
