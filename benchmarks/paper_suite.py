@@ -52,9 +52,12 @@ cores); run seeds of one suite in separate processes if there are cores to spare
 cache).
 
 ``--combine-with benchmarks/results`` adds a stored run's seeds to this one's (main and curves):
-``--seeds 0 3 4`` beside a stored run of seeds 0-2 trains 3 and 4, retrains 0 and shows seeds 0-4,
-but only if seed 0 and every controller come out identical to the stored runs (else this code
-no longer reproduces them and it stops, naming the row, seed and metric that differ).
+``--seeds 3 4`` beside a stored run of seeds 0-2 trains 3 and 4 and shows seeds 0-4, but only if
+every controller and at least one stored training come out identical here: a stored seed also
+in ``--seeds``, or any stored training this ``--out``'s cache holds at this code (train one first,
+e.g. ``--suite main --main-scenarios jinan_1 --seeds 0``). Runs found in the cache are compared
+before anything trains; a run that differs stops it, naming the row, seed and metric (this code
+no longer reproduces the stored runs).
 """
 
 from __future__ import annotations
@@ -1404,11 +1407,12 @@ def run_suites(
         stored_note = ""
         if combined:
             n_trained = combined["runs_checked"]["trained"]
+            n_free = combined["runs_checked"]["seed-free"]
             stored_note = (
                 f"; seeds {', '.join(map(str, combined['seeds']))} from commit "
                 f"{combined['commit']} ({Path(combined['file']).name}), after {n_trained} of its "
-                f"training{'s' if n_trained != 1 else ''} and "
-                f"{combined['runs_checked']['seed-free']} controller runs came out identical here"
+                f"training{'s' if n_trained != 1 else ''}"
+                f"{f' and {n_free} controller runs' if n_free else ''} came out identical here"
             )
         timing = _table(
             ["run", "kind", "wall (s)", "from the cache"],
@@ -1485,8 +1489,9 @@ def main(argv: list[str] | None = None) -> int:
         metavar="PATH",
         help="add the seeds of a stored run of the suite (main, curves) to this run's: a "
         "results folder (benchmarks/results holds paper_suite_<suite>.json), a suite's --out or "
-        "a results JSON; refused unless the same budget and the seeds in common (at least one) "
-        "and the controllers reproduce the stored runs exactly",
+        "a results JSON; refused unless it has the same budget, every controller comes out "
+        "identical here and so does at least one of its trainings (a seed also in --seeds, or "
+        "one that --out's cache holds at this code)",
     )
     args = parser.parse_args(argv)
     try:
