@@ -316,7 +316,7 @@ def _tamper(store, key: str, method: str, index: int, metric: str, factor: float
 
 def test_a_stored_runs_seeds_add_to_this_runs(stored):
     out, store, first = stored
-    again = _combine(out, store)  # seed 1 here, seed 0 only from the store
+    again = _combine(out, store)  # seed 1 rerun here, seed 0 taken from the store
     assert again["main"].tables == first["main"].tables
     assert again["curves"].tables == first["curves"].tables
     for key in ("main", "curves"):
