@@ -231,6 +231,38 @@ def test_store_rejects_other_files(tmp_path) -> None:
 
 
 # ------------------------------------------------------------------------------- processes
+_OPEN_AT = """
+import sys, time
+from c2t_reward.prefer.labels import LabelStore
+start = float(sys.argv[2])
+while time.time() < start:
+    pass
+with LabelStore(sys.argv[1]) as store:
+    print(len(store))
+"""
+
+
+def test_processes_opening_a_new_store_at_once_all_get_it(tmp_path) -> None:
+    """Six processes open one new store at the same instant, ten times over: every open
+    succeeds (SQLite says "database is locked" at once to some of them, without waiting;
+    before the store retried, about 3 % of such opens failed here)."""
+    for round_ in range(10):
+        db = tmp_path / f"r{round_}" / "l.sqlite"
+        start = time.time() + 1.5  # after every interpreter has started
+        procs = [
+            subprocess.Popen(
+                [sys.executable, "-c", _OPEN_AT, str(db), str(start)],
+                stdout=subprocess.PIPE,
+                stderr=subprocess.PIPE,
+                text=True,
+            )
+            for _ in range(6)
+        ]
+        for p in procs:
+            out, err = p.communicate(timeout=120)
+            assert p.returncode == 0 and out.strip() == "0", err
+
+
 def _label_command(buffer: Path, db: Path, out: Path, n_pairs: int, seed: int, sleep: float):
     return [
         sys.executable,
