@@ -26,6 +26,7 @@ from dataclasses import dataclass
 from pathlib import Path
 from typing import Any
 
+from c2t_reward._sqlite import open_store
 from c2t_reward.prefer.labels import insert_or_ignore, select_in
 from c2t_reward.records import RewardError
 
@@ -97,25 +98,16 @@ class AnswerCache:
                 Path(self.path).parent.mkdir(parents=True, exist_ok=True)
             # check_same_thread=False: the OpenAI back end answers from worker threads, but only
             # the controller's thread touches the connection
-            self._db = sqlite3.connect(
-                self.path, timeout=timeout, isolation_level=None, check_same_thread=False
+            self._db, version, columns = open_store(
+                self.path,
+                timeout=timeout,
+                schema_sql=_SCHEMA_SQL,
+                meta_key="cache_version",
+                version=CACHE_VERSION,
+                table="answers",
+                wal=not memory,
+                check_same_thread=False,
             )
-            self._db.execute(f"PRAGMA busy_timeout = {int(timeout * 1000)}")
-            if not memory:
-                mode = self._db.execute("PRAGMA journal_mode = WAL").fetchone()[0]
-                if str(mode).lower() != "wal":
-                    raise AnswerCacheError(f"{self.path}: cannot switch the cache to WAL mode")
-                # In WAL mode NORMAL loses no committed transaction when the process dies.
-                self._db.execute("PRAGMA synchronous = NORMAL")
-            self._db.executescript(_SCHEMA_SQL)
-            self._db.execute(
-                "INSERT OR IGNORE INTO meta (key, value) VALUES ('cache_version', ?)",
-                (CACHE_VERSION,),
-            )
-            version = self._db.execute(
-                "SELECT value FROM meta WHERE key = 'cache_version'"
-            ).fetchone()[0]
-            columns = [r[1] for r in self._db.execute("PRAGMA table_info(answers)")]
         except sqlite3.DatabaseError as exc:
             raise AnswerCacheError(
                 f"{self.path}: not a usable LLM answer cache (SQLite: {exc})"

@@ -80,6 +80,7 @@ from typing import Any
 
 import numpy as np
 
+from c2t_reward._sqlite import open_store
 from c2t_reward.observe.buffer import ObservationBuffer
 from c2t_reward.observe.captions import cached_parse
 from c2t_reward.prefer.judges.base import Judge, Verdict
@@ -277,28 +278,20 @@ class LabelStore:
 
     def __init__(self, path: str | os.PathLike, *, timeout: float = 60.0) -> None:
         self.path = Path(path)
-        deadline = time.monotonic() + timeout
-        while True:
-            try:
-                self.path.parent.mkdir(parents=True, exist_ok=True)
-                version, columns = self._open(timeout)
-                break
-            except sqlite3.OperationalError as exc:
-                # Processes opening a new store at the same instant can get "database is
-                # locked" at once, without SQLite's busy handler (the WAL switch and the schema
-                # of a file another connection is creating): wait, then open it again.
-                if getattr(self, "_db", None) is not None:
-                    self._db.close()
-                transient = "locked" in str(exc) or "busy" in str(exc)
-                if not transient or time.monotonic() > deadline:
-                    raise LabelError(
-                        f"{self.path}: not a usable label store (SQLite: {exc})"
-                    ) from None
-                time.sleep(0.05)
-            except sqlite3.DatabaseError as exc:
-                raise LabelError(f"{self.path}: not a usable label store (SQLite: {exc})") from None
-            except OSError as exc:
-                raise LabelError(f"{self.path}: cannot open the label store: {exc}") from None
+        try:
+            self.path.parent.mkdir(parents=True, exist_ok=True)
+            self._db, version, columns = open_store(
+                self.path,
+                timeout=timeout,
+                schema_sql=_SCHEMA_SQL,
+                meta_key="store_version",
+                version=STORE_VERSION,
+                table="labels",
+            )
+        except sqlite3.DatabaseError as exc:
+            raise LabelError(f"{self.path}: not a usable label store (SQLite: {exc})") from None
+        except OSError as exc:
+            raise LabelError(f"{self.path}: cannot open the label store: {exc}") from None
         if version != STORE_VERSION or tuple(columns) != _COLUMNS:
             raise LabelError(
                 f"{self.path}: label store version {version!r} with columns {columns}, expected "
@@ -316,28 +309,6 @@ class LabelStore:
             )
         #: Who this connection's claims belong to (see :meth:`claim`).
         self.owner = f"{socket.gethostname()}:{os.getpid()}:{secrets.token_hex(4)}"
-
-    def _open(self, timeout: float) -> tuple[Any, list[str]]:
-        """Connect in WAL mode and create the schema where missing; the store's version and
-        its labels table's columns."""
-        # isolation_level=None: transactions are explicit (BEGIN IMMEDIATE ... COMMIT)
-        self._db = sqlite3.connect(self.path, timeout=timeout, isolation_level=None)
-        self._db.execute(f"PRAGMA busy_timeout = {int(timeout * 1000)}")
-        mode = self._db.execute("PRAGMA journal_mode = WAL").fetchone()[0]
-        if str(mode).lower() != "wal":
-            raise LabelError(f"{self.path}: cannot switch the label store to WAL mode")
-        # In WAL mode NORMAL loses no committed transaction when the process dies.
-        self._db.execute("PRAGMA synchronous = NORMAL")
-        self._db.executescript(_SCHEMA_SQL)
-        self._db.execute(
-            "INSERT OR IGNORE INTO meta (key, value) VALUES ('store_version', ?)",
-            (STORE_VERSION,),
-        )
-        version = self._db.execute("SELECT value FROM meta WHERE key = 'store_version'").fetchone()[
-            0
-        ]
-        columns = [r[1] for r in self._db.execute("PRAGMA table_info(labels)")]
-        return version, columns
 
     # ------------------------------------------------------------------ basics
     def close(self) -> None:

@@ -233,25 +233,27 @@ def test_store_rejects_other_files(tmp_path) -> None:
 # ------------------------------------------------------------------------------- processes
 _OPEN_AT = """
 import sys, time
+from c2t_reward.control.cache import AnswerCache
 from c2t_reward.prefer.labels import LabelStore
 start = float(sys.argv[2])
 while time.time() < start:
     pass
-with LabelStore(sys.argv[1]) as store:
+with {"labels": LabelStore, "answers": AnswerCache}[sys.argv[3]](sys.argv[1]) as store:
     print(len(store))
 """
 
 
-def test_processes_opening_a_new_store_at_once_all_get_it(tmp_path) -> None:
-    """Six processes open one new store at the same instant, ten times over: every open
-    succeeds (SQLite says "database is locked" at once to some of them, without waiting;
-    before the store retried, about 3 % of such opens failed here)."""
+@pytest.mark.parametrize("kind", ["labels", "answers"])
+def test_processes_opening_a_new_store_at_once_all_get_it(tmp_path, kind) -> None:
+    """Six processes open one new label store (or LLM answer cache) at the same instant, ten
+    times over: every open succeeds (SQLite says "database is locked" at once to some of them,
+    without waiting; before the stores retried, about 3 % of such opens failed here)."""
     for round_ in range(10):
-        db = tmp_path / f"r{round_}" / "l.sqlite"
+        db = tmp_path / f"r{round_}" / "store.sqlite"
         start = time.time() + 1.5  # after every interpreter has started
         procs = [
             subprocess.Popen(
-                [sys.executable, "-c", _OPEN_AT, str(db), str(start)],
+                [sys.executable, "-c", _OPEN_AT, str(db), str(start), kind],
                 stdout=subprocess.PIPE,
                 stderr=subprocess.PIPE,
                 text=True,
