@@ -69,6 +69,7 @@ import json
 import math
 import sys
 import time
+from collections.abc import Callable
 from dataclasses import asdict, dataclass, field, replace
 from pathlib import Path
 from typing import Any
@@ -998,26 +999,34 @@ SUITE_FUNCS = {
 
 
 # ----------------------------------------------------------------------------- stored seeds
-#: Suites whose rows hold one run per training seed, so that a stored run of the suite can add
-#: its seeds to this one's (``--combine-with``): what names a row, where its per-seed runs are,
-#: which keys of a run must agree, the suite's rows and its renderer from them.
-#: A row is seed-free where the last entry says so: one run whatever the seeds (a controller).
+@dataclass(frozen=True)
+class Combinable:
+    """A suite whose rows hold one run per training seed, so that a stored run of it can add
+    its seeds to this one's (``--combine-with``)."""
+
+    ident: tuple[str, ...]  # the row fields that name a row
+    runs_key: str  # the row field holding its per-seed runs
+    compared: tuple[str, ...] | None  # the keys of a run that must agree (prefixes; None: all)
+    rows: Callable[[Runner, tuple[int, ...]], list[dict]]  # the suite's rows at some seeds
+    render: Callable[[Runner, list[dict], tuple[int, ...]], SuiteResult]  # its tables from rows
+    seed_free: Callable[[dict], bool] = lambda row: False  # one run whatever the seeds
+
+    def name(self, row: dict) -> tuple:
+        """The row's name (its ``ident`` fields)."""
+        return tuple(row.get(k) for k in self.ident)
+
+
 COMBINABLE = {
-    "main": (
+    "main": Combinable(
         ("scenario", "method"),
         "runs",
         None,
         rows_main,
         render_main,
-        lambda row: row["method"] in CONTROLLERS,
+        lambda row: row["method"] in CONTROLLERS,  # a controller's one evaluation
     ),
-    "curves": (
-        ("scenario", "reward"),
-        "points",
-        ("frames", "eval/"),
-        rows_curves,
-        render_curves,
-        lambda row: False,
+    "curves": Combinable(
+        ("scenario", "reward"), "points", ("frames", "eval/"), rows_curves, render_curves
     ),
 }
 
@@ -1068,27 +1077,31 @@ class StoredRun:
         """The stored run's training seeds."""
         return tuple(int(x) for x in self.data["seeds"])
 
+    def rows_by_name(self, how: Combinable) -> dict[tuple, dict]:
+        """The stored rows by name."""
+        return {how.name(row): row for row in self.data["rows"]}
+
     def check(self, suite: str, rows: list[dict], seeds: tuple[int, ...]) -> dict[str, int]:
         """Refuse unless every run of ``rows`` (this code's, at ``seeds``; a None run is one
         :attr:`Runner.peek` did not find) equals the stored run of the same row and seed: the
         seed-free controllers' evaluations, and each training at a seed both hold. Returns how
         many of each were compared."""
-        ident, runs_key, compared, _, _, seed_free = COMBINABLE[suite]
-        stored = {tuple(row.get(k) for k in ident): row for row in self.data["rows"]}
+        how = COMBINABLE[suite]
+        stored = self.rows_by_name(how)
         checked = {"seed-free": 0, "trained": 0}
         for row in rows:
-            name = tuple(row[k] for k in ident)
+            name = how.name(row)
             label = " ".join(map(str, name))
             if name not in stored:
                 raise SuiteError(f"--combine-with: {self.path} has no row {label}")
-            mine, other = row[runs_key], stored[name][runs_key]
-            if seed_free(row):  # one run whatever the seeds: both must be that run
+            mine, other = row[how.runs_key], stored[name][how.runs_key]
+            if how.seed_free(row):  # one run whatever the seeds: both must be that run
                 if len(mine) != 1 or len(other) != 1:
                     raise SuiteError(
                         f"--combine-with: {label} should hold one seed-free run, but holds "
                         f"{len(mine)} here and {len(other)} in {self.path}"
                     )
-                self._agree(label, "(seed-free)", mine[0], other[0], compared)
+                self._agree(label, "(seed-free)", mine[0], other[0], how.compared)
                 checked["seed-free"] += 1
                 continue
             if len(other) != len(self.seeds):
@@ -1099,7 +1112,7 @@ class StoredRun:
             theirs = dict(zip(self.seeds, other, strict=True))
             for seed, run in zip(seeds, mine, strict=True):
                 if run is not None and seed in theirs:
-                    self._agree(label, f"seed {seed}", run, theirs[seed], compared)
+                    self._agree(label, f"seed {seed}", run, theirs[seed], how.compared)
                     checked["trained"] += 1
         return checked
 
@@ -1112,23 +1125,22 @@ class StoredRun:
         the ``reproduced`` trainings of the stored seeds that the cache holds), or nothing
         shows that this code still reproduces the stored runs. Returns the rows, the seeds
         and what was combined (for the results' metadata)."""
-        ident, runs_key, _, _, _, seed_free = COMBINABLE[suite]
+        how = COMBINABLE[suite]
         checked = self.check(suite, rows, seeds)
         checked["trained"] += reproduced
         if not checked["trained"]:
             raise self.unchecked(suite)
-        stored = {tuple(row.get(k) for k in ident): row for row in self.data["rows"]}
+        stored = self.rows_by_name(how)
         union = tuple(sorted(set(seeds) | set(self.seeds)))
         out = []
         for row in rows:
-            name = tuple(row[k] for k in ident)
-            if seed_free(row):
+            if how.seed_free(row):
                 out.append(row)
                 continue
-            by_seed = dict(zip(self.seeds, stored[name][runs_key], strict=True))
-            by_seed.update(zip(seeds, row[runs_key], strict=True))
-            out.append({**row, runs_key: [by_seed[s] for s in union]})
-        ours = {tuple(row[k] for k in ident) for row in rows}
+            by_seed = dict(zip(self.seeds, stored[how.name(row)][how.runs_key], strict=True))
+            by_seed.update(zip(seeds, row[how.runs_key], strict=True))
+            out.append({**row, how.runs_key: [by_seed[s] for s in union]})
+        ours = {how.name(row) for row in rows}
         info = {
             "file": str(self.path),
             "commit": self.data.get("commit"),
@@ -1376,7 +1388,7 @@ def run_suites(
         for name in suites:
             stored[name] = StoredRun.find(where, runner.key(name), runner, name)
             others = tuple(x for x in stored[name].seeds if x not in seeds)  # not rerun here
-            found = COMBINABLE[name][3](peek, others) if others else []
+            found = COMBINABLE[name].rows(peek, others) if others else []
             reproduced[name] = stored[name].check(name, found, others)["trained"]
             if not reproduced[name] and not set(stored[name].seeds) & set(seeds):
                 raise stored[name].unchecked(name)
@@ -1390,7 +1402,7 @@ def run_suites(
             rows, shown_seeds, combined = stored[name].combine(
                 name, result.rows, seeds, reproduced[name]
             )
-            result = COMBINABLE[name][4](runner, rows, shown_seeds)
+            result = COMBINABLE[name].render(runner, rows, shown_seeds)
         wall = time.perf_counter() - t0
         runs = runner.runs[first:]
         key = runner.key(name)  # the suite's name, or its name and scenarios off the default

@@ -36,8 +36,7 @@ def open_store(
         db = sqlite3.connect(
             path, timeout=timeout, isolation_level=None, check_same_thread=check_same_thread
         )
-        try:
-            db.execute(f"PRAGMA busy_timeout = {int(timeout * 1000)}")
+        try:  # connect's timeout is SQLite's busy timeout
             if wal:
                 mode = db.execute("PRAGMA journal_mode = WAL").fetchone()[0]
                 if str(mode).lower() != "wal":
