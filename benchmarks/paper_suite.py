@@ -7,7 +7,8 @@
 Suites (``--suite``, several allowed; ``all`` is every one, in this order):
 
 * ``main`` (Table main_jh): FixedTime, MaxPressure, Efficient-/Advanced-MaxPressure, the RL
-  baselines of ``recipes.dqn`` where it exists, MAPPO ext and MAPPO c2t on each main scenario;
+  baselines of ``recipes.dqn`` where it exists (and Advanced-CoLight with the C2T reward, as the
+  paper's New York rows), MAPPO ext and MAPPO c2t on each main scenario;
   ATT, AQL, AWT, TTC P10/P25, harsh brakes/km, stops per vehicle and speed variance, mean +- std
   over the seeds.
 * ``scale`` (Table main_ny): MAPPO ext and c2t trained on the large networks, and the policies
@@ -57,7 +58,14 @@ every controller and at least one stored training come out identical here: a sto
 in ``--seeds``, or any stored training this ``--out``'s cache holds at this code (train one first,
 e.g. ``--suite main --main-scenarios jinan_1 --seeds 0``). Runs found in the cache are compared
 before anything trains; a run that differs stops it, naming the row, seed and metric (this code
-no longer reproduces the stored runs).
+no longer reproduces the stored runs). The stored rows this run does not make (another
+scenario, a method left out) are kept, and this run's rows the stored run lacks are added: each
+row keeps its own seeds (the main table's ``seeds`` column).
+
+``--methods 'Advanced-CoLight' 'MAPPO c2t'`` trains only those methods of the main and scale
+suites (the controllers always run); ``--from-cache`` trains nothing, and the main and curves
+tables hold the trainings the cache has (each row with the seeds found), e.g. those run by
+separate processes through :class:`Runner`; both combine with ``--combine-with``.
 """
 
 from __future__ import annotations
@@ -127,6 +135,12 @@ RL_BASELINES = {
     "Advanced-CoLight": "advanced_colight",
     "AttendLight": "attendlight",
 }
+#: C2T on top of an RL baseline (the paper's New York rows): label -> algo.
+RL_C2T = {"Advanced-CoLight + c2t": "advanced_colight"}
+#: The trained methods of the main suite, in the table's order (``--methods`` picks some).
+MAIN_METHODS = (*RL_BASELINES, *RL_C2T, "MAPPO ext", "MAPPO c2t")
+#: The trained methods of the scale suite (the zero-shot rows follow MAPPO ext and c2t).
+SCALE_METHODS = ("Advanced-CoLight", *RL_C2T, "MAPPO ext", "MAPPO c2t")
 #: The ablation's arms: label -> reward config overrides.
 ABLATIONS = {
     "C2T (full)": ["reward=c2t"],
@@ -304,6 +318,9 @@ class Runner:
     main_scenarios: tuple[str, ...] | None = None  # in place of the budget's main scenarios
     scale_scenarios: tuple[str, ...] | None = None  # in place of the budget's scale scenarios
     ablation_scenario: str | None = None  # in place of the budget's ablation scenario
+    # the main and scale suites' trained methods to run (labels of MAIN_METHODS or
+    # SCALE_METHODS; None: all); the seed-free controllers always run
+    methods: tuple[str, ...] | None = None
     # take trainings from the cache only: one not there has None for its eval and history
     # (how --combine-with finds which stored runs this code has also run)
     peek: bool = False
@@ -323,6 +340,13 @@ class Runner:
         self.code_env = code_digest(("c2t_env",))
         self.code_all = code_digest(("c2t_env", "c2t_reward", "recipes", "conf"))
         self._policies: dict[str, Any] = {}
+
+    def wants(self, method: str) -> bool:
+        """Whether this run trains ``method`` (a label of :data:`MAIN_METHODS` or
+        :data:`SCALE_METHODS`; the DQN ones only where ``recipes.dqn`` runs)."""
+        if (method in RL_BASELINES or method in RL_C2T) and not _dqn_available(self):
+            return False
+        return self.methods is None or method in self.methods
 
     def key(self, suite: str) -> str:
         """The name suite ``suite``'s outputs go under: the suite's own name on the budget's
@@ -544,37 +568,53 @@ def rows_main(r: Runner, seeds: tuple[int, ...]) -> list[dict]:
     per seed (one in all for a controller)."""
     rows = []
     for scenario in r.scenarios.main:
-        scorer = r.scorer(scenario)
         methods: dict[str, list[dict]] = {}
         for label, name in CONTROLLERS.items():
             methods[label] = [r.controller(name, scenario)]
-        if _dqn_available(r):
-            for label, algo in RL_BASELINES.items():
-                methods[label] = [
-                    r.train(scenario, s, [f"algo={algo}", "reward=ext"], recipe="dqn")["eval"]
-                    for s in seeds
-                ]
-        methods["MAPPO ext"] = [r.train(scenario, s, ["reward=ext"])["eval"] for s in seeds]
-        methods["MAPPO c2t"] = [r.train(scenario, s, _c2t(scorer))["eval"] for s in seeds]
+        wanted = [m for m in MAIN_METHODS if r.wants(m)]
+        scorer = r.scorer(scenario) if any("c2t" in m for m in wanted) else None
+        for label in wanted:
+            if label in RL_BASELINES:
+                algo, reward, recipe = RL_BASELINES[label], ["reward=ext"], "dqn"
+            elif label in RL_C2T:
+                algo, reward, recipe = RL_C2T[label], _c2t(scorer), "dqn"
+            else:
+                algo, recipe = None, "mappo"
+                reward = ["reward=ext"] if label == "MAPPO ext" else _c2t(scorer)
+            extra = [f"algo={algo}"] if algo else []
+            methods[label] = [
+                r.train(scenario, s, [*extra, *reward], recipe=recipe)["eval"] for s in seeds
+            ]
         for label, runs in methods.items():
             paper = PAPER_MAIN.get(scenario, {}).get(
                 {"MAPPO ext": "ext", "MAPPO c2t": "c2t"}.get(label, "")
             )
-            rows.append({"scenario": scenario, "method": label, "runs": runs, "paper": paper})
+            row = {"scenario": scenario, "method": label, "runs": runs, "paper": paper}
+            if label not in CONTROLLERS:
+                row["seeds"] = list(seeds)  # a run per seed (rows combined may differ in them)
+            rows.append(row)
     return rows
 
 
 def render_main(r: Runner, rows: list[dict], seeds: tuple[int, ...]) -> SuiteResult:
     """The main suite's table from its rows (``{scenario, method, runs, paper}``)."""
-    header = ["scenario", "method", *(HEAD[k] for k in METRICS), "paper ATT / AQL / AWT"]
+    header = [
+        "scenario",
+        "method",
+        "seeds",
+        *(HEAD[k] for k in METRICS),
+        "paper ATT / AQL / AWT",
+    ]
     body = []
     for row in rows:
         values = _rows_mean(row["runs"])
         paper = row["paper"]
+        trained = row["method"] not in CONTROLLERS  # a controller's one run is seed-free
         body.append(
             [
                 row["scenario"],
                 row["method"],
+                str(len(row["runs"])) if trained else "-",
                 *(_cell(values[k]) for k in METRICS),
                 " / ".join(f"{v:g}" for v in paper) if paper else "",
             ]
@@ -588,25 +628,23 @@ def suite_scale(r: Runner, seeds: tuple[int, ...]) -> SuiteResult:
     keys = ("att", "aql", "awt", "ttc_p10", "harsh_brakes_per_km", "oscillation")
     header = ["scenario", "method", *(HEAD[k] for k in keys), "paper ATT/AQL/AWT"]
     source = r.scenarios.main[0]
-    src_scorer = r.scorer(source)
-    zero = {
-        "ext": [r.train(source, s, ["reward=ext"]) for s in seeds],
-        "c2t": [r.train(source, s, _c2t(src_scorer)) for s in seeds],
-    }
+    zero = {}  # the source's policies, for the zero-shot rows (with their MAPPO rows)
+    if r.wants("MAPPO ext"):
+        zero["ext"] = [r.train(source, s, ["reward=ext"]) for s in seeds]
+    if r.wants("MAPPO c2t"):
+        src_scorer = r.scorer(source)
+        zero["c2t"] = [r.train(source, s, _c2t(src_scorer)) for s in seeds]
     for scenario in r.scenarios.scale:
-        scorer = r.scorer(scenario)
+        wanted = [m for m in SCALE_METHODS if r.wants(m)]
+        scorer = r.scorer(scenario) if any("c2t" in m for m in wanted) else None
         methods: dict[str, list[dict]] = {"MaxPressure": [r.controller("maxpressure", scenario)]}
-        if _dqn_available(r):  # the paper's New York rows: Advanced-CoLight, and C2T on top
-            for label, reward in (
-                ("Advanced-CoLight", ["reward=ext"]),
-                ("Advanced-CoLight + c2t", _c2t(scorer)),
-            ):
-                methods[label] = [
-                    r.train(scenario, s, ["algo=advanced_colight", *reward], recipe="dqn")["eval"]
-                    for s in seeds
-                ]
-        methods["MAPPO ext"] = [r.train(scenario, s, ["reward=ext"])["eval"] for s in seeds]
-        methods["MAPPO c2t"] = [r.train(scenario, s, _c2t(scorer))["eval"] for s in seeds]
+        for label in wanted:  # the paper's New York rows: Advanced-CoLight, and C2T on top
+            reward = ["reward=ext"] if label in ("Advanced-CoLight", "MAPPO ext") else _c2t(scorer)
+            if label.startswith("Advanced-CoLight"):
+                overrides, recipe = ["algo=advanced_colight", *reward], "dqn"
+            else:
+                overrides, recipe = reward, "mappo"
+            methods[label] = [r.train(scenario, s, overrides, recipe=recipe)["eval"] for s in seeds]
         for reward, runs in zero.items():
             methods[f"MAPPO {reward}, zero-shot from {source}"] = [
                 r.policy_eval(run, scenario) for run in runs
@@ -1009,11 +1047,22 @@ class Combinable:
     compared: tuple[str, ...] | None  # the keys of a run that must agree (prefixes; None: all)
     rows: Callable[[Runner, tuple[int, ...]], list[dict]]  # the suite's rows at some seeds
     render: Callable[[Runner, list[dict], tuple[int, ...]], SuiteResult]  # its tables from rows
+    method: Callable[[dict], str]  # the row's method (a label of MAIN_METHODS, or a controller)
+    order: tuple[str, ...]  # the methods in the table's order, per scenario
     seed_free: Callable[[dict], bool] = lambda row: False  # one run whatever the seeds
 
     def name(self, row: dict) -> tuple:
         """The row's name (its ``ident`` fields)."""
         return tuple(row.get(k) for k in self.ident)
+
+    def label(self, row: dict) -> str:
+        """The row's name as the messages show it."""
+        return " ".join(map(str, self.name(row)))
+
+    def rank(self, row: dict) -> int:
+        """The row's place among its scenario's rows (unknown methods last)."""
+        method = self.method(row)
+        return self.order.index(method) if method in self.order else len(self.order)
 
 
 COMBINABLE = {
@@ -1023,12 +1072,46 @@ COMBINABLE = {
         None,
         rows_main,
         render_main,
+        lambda row: row["method"],
+        (*CONTROLLERS, *MAIN_METHODS),
         lambda row: row["method"] in CONTROLLERS,  # a controller's one evaluation
     ),
     "curves": Combinable(
-        ("scenario", "reward"), "points", ("frames", "eval/"), rows_curves, render_curves
+        ("scenario", "reward"),
+        "points",
+        ("frames", "eval/"),
+        rows_curves,
+        render_curves,
+        lambda row: f"MAPPO {row['reward']}",
+        ("MAPPO ext", "MAPPO c2t"),
     ),
 }
+
+
+def _row_seeds(row: dict, seeds: tuple[int, ...]) -> tuple[int, ...]:
+    """The training seeds of ``row``'s runs: its own ``seeds`` field where it has one (rows
+    combined from runs of different seeds), else the run's ``seeds``."""
+    return tuple(int(x) for x in row.get("seeds") or seeds)
+
+
+def drop_missing(how: Combinable, rows: list[dict], seeds: tuple[int, ...]) -> list[dict]:
+    """``rows`` without the trainings :attr:`Runner.peek` did not find (None runs), each kept
+    row with the seeds of the runs it still holds; rows left with no run are dropped."""
+    out = []
+    for row in rows:
+        if how.seed_free(row):
+            out.append(row)
+            continue
+        kept = [
+            (seed, run)
+            for seed, run in zip(_row_seeds(row, seeds), row[how.runs_key], strict=True)
+            if run is not None
+        ]
+        if kept:
+            out.append(
+                {**row, how.runs_key: [run for _, run in kept], "seeds": [s for s, _ in kept]}
+            )
+    return out
 
 
 @dataclass
@@ -1081,19 +1164,24 @@ class StoredRun:
         """The stored rows by name."""
         return {how.name(row): row for row in self.data["rows"]}
 
-    def check(self, suite: str, rows: list[dict], seeds: tuple[int, ...]) -> dict[str, int]:
-        """Refuse unless every run of ``rows`` (this code's, at ``seeds``; a None run is one
-        :attr:`Runner.peek` did not find) equals the stored run of the same row and seed: the
-        seed-free controllers' evaluations, and each training at a seed both hold. Returns how
-        many of each were compared."""
+    def row_seeds(self, row: dict) -> tuple[int, ...]:
+        """The seeds of a stored row's runs (its own, or the stored run's)."""
+        return _row_seeds(row, self.seeds)
+
+    def check(self, suite: str, rows: list[dict], seeds: tuple[int, ...]) -> dict[str, set]:
+        """Refuse unless every run of ``rows`` (this code's, at ``seeds`` unless a row names
+        its own; a None run is one :attr:`Runner.peek` did not find) equals the stored run of
+        the same row and seed: the seed-free controllers' evaluations, and each training at a
+        seed both hold. A row the stored run lacks (a method it did not run) is this run's
+        alone. Returns what was compared: the seed-free rows, and (row, seed) per training."""
         how = COMBINABLE[suite]
         stored = self.rows_by_name(how)
-        checked = {"seed-free": 0, "trained": 0}
+        checked: dict[str, set] = {"seed-free": set(), "trained": set()}
         for row in rows:
             name = how.name(row)
-            label = " ".join(map(str, name))
+            label = how.label(row)
             if name not in stored:
-                raise SuiteError(f"--combine-with: {self.path} has no row {label}")
+                continue
             mine, other = row[how.runs_key], stored[name][how.runs_key]
             if how.seed_free(row):  # one run whatever the seeds: both must be that run
                 if len(mine) != 1 or len(other) != 1:
@@ -1102,54 +1190,69 @@ class StoredRun:
                         f"{len(mine)} here and {len(other)} in {self.path}"
                     )
                 self._agree(label, "(seed-free)", mine[0], other[0], how.compared)
-                checked["seed-free"] += 1
+                checked["seed-free"].add(label)
                 continue
-            if len(other) != len(self.seeds):
+            their_seeds = self.row_seeds(stored[name])
+            if len(other) != len(their_seeds):
                 raise SuiteError(
                     f"--combine-with: {label} in {self.path} holds {len(other)} runs for its "
-                    f"{len(self.seeds)} seeds {list(self.seeds)}"
+                    f"{len(their_seeds)} seeds {list(their_seeds)}"
                 )
-            theirs = dict(zip(self.seeds, other, strict=True))
-            for seed, run in zip(seeds, mine, strict=True):
+            theirs = dict(zip(their_seeds, other, strict=True))
+            for seed, run in zip(_row_seeds(row, seeds), mine, strict=True):
                 if run is not None and seed in theirs:
                     self._agree(label, f"seed {seed}", run, theirs[seed], how.compared)
-                    checked["trained"] += 1
+                    checked["trained"].add((label, seed))
         return checked
 
     def combine(
-        self, suite: str, rows: list[dict], seeds: tuple[int, ...], reproduced: int
+        self, suite: str, rows: list[dict], seeds: tuple[int, ...], reproduced: set
     ) -> tuple[list[dict], tuple[int, ...], dict]:
-        """``rows`` (this run's, at ``seeds``) with the stored seeds added: per row, a run per
-        seed of the union, this run's where it has one. Every run both hold must agree
-        (:meth:`check`), and at least one training must have been compared (here or among
-        the ``reproduced`` trainings of the stored seeds that the cache holds), or nothing
-        shows that this code still reproduces the stored runs. Returns the rows, the seeds
-        and what was combined (for the results' metadata)."""
+        """``rows`` (this run's, at ``seeds``) with the stored run's: per row, a run per seed
+        of either (this run's where both have one); the stored rows this run did not make (a
+        scenario or method it left out), and this run's rows the stored run lacks, as they are.
+        Every run both hold must agree (:meth:`check`), and at least one training must have
+        been compared (here or among the ``reproduced`` (row, seed) trainings of the stored
+        seeds that the cache holds), or nothing shows that this code still reproduces the
+        stored runs. Returns the rows (each trained one with its ``seeds``), the union of the
+        seeds and what was combined (for the results' metadata)."""
         how = COMBINABLE[suite]
         checked = self.check(suite, rows, seeds)
-        checked["trained"] += reproduced
+        checked["trained"] |= reproduced
         if not checked["trained"]:
             raise self.unchecked(suite)
-        stored = self.rows_by_name(how)
-        union = tuple(sorted(set(seeds) | set(self.seeds)))
-        out = []
+        merged: dict[tuple, dict] = {}
+        for row in self.data["rows"]:
+            seeded = {} if how.seed_free(row) else {"seeds": list(self.row_seeds(row))}
+            merged[how.name(row)] = {**row, **seeded}
+        added = []
         for row in rows:
-            if how.seed_free(row):
-                out.append(row)
+            name = how.name(row)
+            if how.seed_free(row) or name not in merged:
+                if name not in merged:
+                    added.append(how.label(row))
+                seeded = {} if how.seed_free(row) else {"seeds": list(_row_seeds(row, seeds))}
+                merged[name] = {**row, **seeded}
                 continue
-            by_seed = dict(zip(self.seeds, stored[how.name(row)][how.runs_key], strict=True))
-            by_seed.update(zip(seeds, row[how.runs_key], strict=True))
-            out.append({**row, how.runs_key: [by_seed[s] for s in union]})
-        ours = {how.name(row) for row in rows}
+            old = merged[name]
+            by_seed = dict(zip(self.row_seeds(old), old[how.runs_key], strict=True))
+            by_seed.update(zip(_row_seeds(row, seeds), row[how.runs_key], strict=True))
+            union = sorted(by_seed)
+            merged[name] = {**row, how.runs_key: [by_seed[s] for s in union], "seeds": union}
+        scenarios = list(dict.fromkeys(row["scenario"] for row in merged.values()))
+        out = sorted(
+            merged.values(), key=lambda row: (scenarios.index(row["scenario"]), how.rank(row))
+        )
+        shown = tuple(sorted({s for row in out for s in row.get("seeds", ())} or set(seeds)))
         info = {
             "file": str(self.path),
             "commit": self.data.get("commit"),
             "code": self.data.get("code"),
             "seeds": list(self.seeds),
-            "runs_checked": checked,
-            "stored_rows_left_out": [" ".join(map(str, n)) for n in stored if n not in ours],
+            "runs_checked": {k: len(v) for k, v in checked.items()},
+            "rows_added": added,
         }
-        return out, union, info
+        return out, shown, info
 
     def unchecked(self, suite: str) -> SuiteError:
         """The refusal of a combination that no training of the stored seeds checks."""
@@ -1340,11 +1443,16 @@ def run_suites(
     scale_scenarios: tuple[str, ...] | None = None,
     ablation_scenario: str | None = None,
     combine_with: str | Path | None = None,
+    methods: tuple[str, ...] | None = None,
+    from_cache: bool = False,
     log=print,
 ) -> dict[str, SuiteResult]:
     """Run the named suites (``all`` for every one) and write their tables; returns them.
     With ``combine_with`` (a results folder, a suite's ``--out`` or a results JSON), the stored
-    run of each suite adds its seeds to this run's (:meth:`StoredRun.combine`)."""
+    run of each suite adds its seeds and rows to this run's (:meth:`StoredRun.combine`).
+    ``methods`` (labels of :data:`MAIN_METHODS` and :data:`SCALE_METHODS`) limits the main and
+    scale suites' trainings to those methods; ``from_cache`` trains nothing: the tables hold
+    the trainings the cache has (the scorers and controllers still run where not cached)."""
     if "all" in suites:
         suites = list(SUITES)
     bad = [s for s in suites if s not in SUITE_FUNCS]
@@ -1366,6 +1474,28 @@ def run_suites(
                 f"{option}: unknown scenario {', '.join(unknown)}; expected any of "
                 f"{', '.join(known)} (`python -m c2t_env scenarios`)"
             )
+    if methods is not None:
+        known_methods = list(dict.fromkeys((*MAIN_METHODS, *SCALE_METHODS)))
+        unknown = [m for m in methods if m not in known_methods]
+        if unknown:
+            raise SuiteError(
+                f"--methods: unknown {', '.join(unknown)}; expected any of "
+                f"{', '.join(known_methods)} (the controllers always run)"
+            )
+        other = [s for s in suites if s not in ("main", "scale")]
+        if other:
+            raise SuiteError(
+                f"--methods picks the main and scale suites' methods; the {', '.join(other)} "
+                f"suite{'s' if len(other) > 1 else ''} would still train their own"
+            )
+        dqn = [m for m in methods if m in RL_BASELINES or m in RL_C2T]
+        if dqn and not rl_baselines:
+            raise SuiteError(f"--methods {', '.join(dqn)} are RL baselines: drop --no-rl-baselines")
+    if from_cache and any(s not in COMBINABLE for s in suites):
+        raise SuiteError(
+            f"--from-cache builds the {', '.join(COMBINABLE)} suites' tables from the cache; "
+            f"not {', '.join(s for s in suites if s not in COMBINABLE)}"
+        )
     write = budget == "paper" if write is None else write
     out = Path(out).resolve()
     runner = Runner(
@@ -1377,6 +1507,8 @@ def run_suites(
         main_scenarios=main_scenarios,
         scale_scenarios=scale_scenarios,
         ablation_scenario=ablation_scenario,
+        methods=tuple(methods) if methods is not None else None,
+        peek=from_cache,
     )
     seeds = tuple(seeds) if seeds else runner.budget.seeds
     stored, reproduced = {}, {}
@@ -1384,23 +1516,36 @@ def run_suites(
         where = Path(combine_with)
         if not where.exists():
             raise SuiteError(f"--combine-with: {where} does not exist")
-        peek = replace(runner, peek=True, runs=[])  # the stored seeds' runs the cache holds
+        # the stored seeds' runs of every method that the cache holds
+        peek = replace(runner, peek=True, methods=None, runs=[])
         for name in suites:
-            stored[name] = StoredRun.find(where, runner.key(name), runner, name)
-            others = tuple(x for x in stored[name].seeds if x not in seeds)  # not rerun here
-            found = COMBINABLE[name].rows(peek, others) if others else []
-            reproduced[name] = stored[name].check(name, found, others)["trained"]
-            if not reproduced[name] and not set(stored[name].seeds) & set(seeds):
-                raise stored[name].unchecked(name)
+            found_in = stored[name] = StoredRun.find(where, runner.key(name), runner, name)
+            how = COMBINABLE[name]
+            found = how.rows(peek, found_in.seeds)
+            reproduced[name] = found_in.check(name, found, found_in.seeds)["trained"]
+            rerun = not from_cache and any(  # a stored training that this run trains again
+                not how.seed_free(row)
+                and runner.wants(how.method(row))
+                and set(found_in.row_seeds(row)) & set(seeds)
+                for row in found_in.data["rows"]
+            )
+            if not reproduced[name] and not rerun:
+                raise found_in.unchecked(name)
     results = {}
     for name in suites:
         t0 = time.perf_counter()
         first = len(runner.runs)
-        result = SUITE_FUNCS[name](runner, seeds)
         shown_seeds, combined = seeds, {}
+        if from_cache:  # the trainings the cache lacks are left out, and their seeds
+            how = COMBINABLE[name]
+            rows = drop_missing(how, how.rows(runner, seeds), seeds)
+            shown_seeds = tuple(sorted({s for row in rows for s in row.get("seeds", ())}))
+            result = how.render(runner, rows, shown_seeds)
+        else:
+            result = SUITE_FUNCS[name](runner, seeds)
         if name in stored:
             rows, shown_seeds, combined = stored[name].combine(
-                name, result.rows, seeds, reproduced[name]
+                name, result.rows, shown_seeds, reproduced[name]
             )
             result = COMBINABLE[name].render(runner, rows, shown_seeds)
         wall = time.perf_counter() - t0
@@ -1505,6 +1650,21 @@ def main(argv: list[str] | None = None) -> int:
         "identical here and so does at least one of its trainings (a seed also in --seeds, or "
         "one that --out's cache holds at this code)",
     )
+    parser.add_argument(
+        "--methods",
+        nargs="+",
+        metavar="METHOD",
+        help="train only these methods of the main and scale suites (quote the labels: "
+        f"{', '.join(repr(m) for m in dict.fromkeys((*MAIN_METHODS, *SCALE_METHODS)))}); the "
+        "controllers always run; with --combine-with the stored rows of the other methods stay",
+    )
+    parser.add_argument(
+        "--from-cache",
+        action="store_true",
+        help="train nothing: the main and curves tables hold the trainings --out's cache has "
+        "(e.g. run by other processes), each row with the seeds found; with --combine-with, "
+        "added to the stored rows",
+    )
     args = parser.parse_args(argv)
     try:
         run_suites(
@@ -1519,6 +1679,8 @@ def main(argv: list[str] | None = None) -> int:
             scale_scenarios=tuple(args.scale_scenarios) if args.scale_scenarios else None,
             ablation_scenario=args.ablation_scenario,
             combine_with=args.combine_with,
+            methods=tuple(args.methods) if args.methods else None,
+            from_cache=args.from_cache,
         )
     except SuiteError as exc:
         parser.error(str(exc))

@@ -45,17 +45,20 @@ def test_every_suite_writes_its_tables_and_figures(quick):
             assert fig.exists() and fig.stat().st_size > 5000
 
     main = results["main"].tables[0]
-    assert _header(main)[:3] == ["scenario", "method", "ATT (s)"]
+    assert _header(main)[:4] == ["scenario", "method", "seeds", "ATT (s)"]
     assert "stops/veh" in _header(main) and "speed var" in _header(main)
     methods = _column(main, 1)
     assert methods == [
         *paper_suite.CONTROLLERS,
         *paper_suite.RL_BASELINES,
+        "Advanced-CoLight + c2t",
         "MAPPO ext",
         "MAPPO c2t",
     ]
+    n_free = len(paper_suite.CONTROLLERS)
+    assert _column(main, 2) == ["-"] * n_free + ["1"] * (len(methods) - n_free)
     for row in main[2:]:  # every metric is a number (a quick run still measures everything)
-        cells = [c.strip() for c in row.strip("|").split("|")][2:-1]
+        cells = [c.strip() for c in row.strip("|").split("|")][3:-1]
         assert all(c != "n/a" for c in cells), row
 
     ablation = results["ablation"].tables[0]
@@ -411,3 +414,81 @@ def test_a_stored_run_that_cannot_combine_is_refused_before_anything_runs(stored
     with pytest.raises(paper_suite.SuiteError, match="is not JSON"):
         _combine(fresh, other)
     assert sorted((fresh / "cache").iterdir()) == before  # nothing trained
+
+
+def test_methods_add_rows_to_a_stored_run(stored, tmp_path):
+    """``--methods Advanced-CoLight --seeds 0`` beside a stored run without RL baselines (in
+    the results' older form, without per-row seeds): the stored MAPPO rows stay with their two
+    seeds, the new row has its one, and no MAPPO training runs."""
+    out, store, first = stored
+    results = tmp_path / "results"
+    shutil.copytree(store, results)
+    path = results / "paper_suite_main.json"
+    data = json.loads(path.read_text())
+    for row in data["rows"]:
+        row.pop("seeds", None)
+    path.write_text(json.dumps(data))
+    again = paper_suite.run_suites(
+        ["main"],
+        budget="quick",
+        out=out,
+        seeds=(0,),
+        write=False,
+        methods=("Advanced-CoLight",),
+        combine_with=results,
+        log=lambda m: None,
+    )
+    table = again["main"].tables[0]
+    controllers = list(paper_suite.CONTROLLERS)
+    assert _column(table, 1) == [*controllers, "Advanced-CoLight", "MAPPO ext", "MAPPO c2t"]
+    assert _column(table, 2) == ["-"] * len(controllers) + ["1", "2", "2"]
+    rows = {r["method"]: r for r in again["main"].rows}
+    before = {r["method"]: r for r in first["main"].rows}
+    for method in ("MAPPO ext", "MAPPO c2t"):
+        assert rows[method]["runs"] == before[method]["runs"] and rows[method]["seeds"] == [0, 1]
+    assert rows["Advanced-CoLight"]["seeds"] == [0]
+    saved = json.loads((out / "main.json").read_text())
+    assert saved["seeds"] == [0, 1]
+    assert saved["combined_with"]["rows_added"] == ["grid_3x4 Advanced-CoLight"]
+    assert saved["combined_with"]["runs_checked"]["trained"] == 4  # found in the cache
+    trained = [r["name"] for r in saved["runs"] if r["kind"] == "train"]
+    assert trained and all(n.startswith("dqn ") for n in trained)
+
+
+def test_from_cache_tables_hold_the_trainings_the_cache_has(stored):
+    out, store, first = stored
+    before = sorted((out / "cache").iterdir())
+    kw = dict(budget="quick", out=out, seeds=(0, 1, 7), write=False, rl_baselines=False)
+    alone = paper_suite.run_suites(["main", "curves"], from_cache=True, log=lambda m: None, **kw)
+    assert alone["main"].tables == first["main"].tables  # seed 7 never trained: left out
+    assert alone["curves"].tables == first["curves"].tables
+    for row in alone["main"].rows:
+        assert row.get("seeds", [0, 1]) == [0, 1]
+    assert json.loads((out / "curves.json").read_text())["seeds"] == [0, 1]  # the ones found
+    assert sorted((out / "cache").iterdir()) == before  # nothing trained
+    # with the stored run: both seeds checked against the cache's, the same tables
+    again = paper_suite.run_suites(
+        ["main", "curves"], from_cache=True, combine_with=store, log=lambda m: None, **kw
+    )
+    assert again["main"].tables == first["main"].tables
+    assert again["curves"].tables == first["curves"].tables
+    data = json.loads((out / "main.json").read_text())
+    assert data["seeds"] == [0, 1] and data["combined_with"]["runs_checked"]["trained"] == 4
+    assert sorted((out / "cache").iterdir()) == before
+
+
+def test_bad_methods_and_from_cache_are_named(tmp_path):
+    def run(**kw):
+        return paper_suite.run_suites(
+            kw.pop("suites", ["main"]), budget="quick", out=tmp_path, write=False, **kw
+        )
+
+    with pytest.raises(paper_suite.SuiteError, match="--methods: unknown PPO"):
+        run(methods=("PPO",))
+    with pytest.raises(paper_suite.SuiteError, match="the curves suite would still train"):
+        run(suites=["main", "curves"], methods=("MAPPO ext",))
+    with pytest.raises(paper_suite.SuiteError, match="drop --no-rl-baselines"):
+        run(methods=("CoLight",), rl_baselines=False)
+    with pytest.raises(paper_suite.SuiteError, match="not ablation"):
+        run(suites=["ablation"], from_cache=True)
+    assert not (tmp_path / "cache").exists() or not any((tmp_path / "cache").iterdir())
