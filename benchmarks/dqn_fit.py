@@ -3,21 +3,26 @@ same run.
 
 The DQN baselines follow the authors' round: up to ``algo.epochs`` passes of ``batch_size``-step
 minibatches over a ``replay_sample``-step sample, thousands of small updates per iteration; that
-fit, not the simulation, is most of a round's time. Two changes made it cheaper:
+fit, not the simulation, is most of a round's time. Three changes made it cheaper:
 
 * threads: the env's parallel numba kernel runs on OpenMP, which torch shares, and left torch at
   numba's thread count (2 here) whatever ``experiment.threads`` said; the TorchRL env now puts
   it back after every kernel call (``c2t_env.torch_env``);
 * targets once: the target network is fixed during an iteration, so ``max_a Q_target(s', a)``
   is computed in one forward pass over the sample (what the authors' ``prepare_Xs_Y`` does
-  before Keras' ``fit``) instead of once per minibatch.
+  before Keras' ``fit``) instead of once per minibatch;
+* direct loss: the TD(0) targets computed once for the sample too, and each minibatch's loss
+  from plain tensor slices inside one swap of the online parameters, instead of a ``DQNLoss``
+  call (TensorDict copies, parameter swaps, key lookups) per minibatch; the same losses and
+  weights bit for bit (``tests/recipes/test_dqn.py``).
 
 For each algo: one batch collected under the untrained epsilon-greedy policy fills the buffer,
 then each case fits from the same initial network and optimizer state (``--passes`` passes, no
 early stop), the cases interleaved ``--repeats`` times: before (target per minibatch, 2
-threads), 1 thread, 1 thread + targets once. Reported: milliseconds per minibatch update
-(median), the speed-up, and the mean minibatch loss of the first and last case (the same
-targets; only the summation order differs).
+threads), 1 thread, 1 thread + targets once, and that + the direct loss. Reported:
+milliseconds per minibatch update (median), the speed-ups of the direct loss over targets once
+and over before, and the mean minibatch loss of the cases (before and targets once: the same
+targets, only the summation order differs; targets once and direct: identical).
 
 Writes ``benchmarks/results/dqn_fit.json`` and a block in ``benchmarks/RESULTS.md``.
 
@@ -77,7 +82,15 @@ def setup(env_name: str, algo_name: str, num_envs: int):
 
 
 def time_fit(
-    cfg, loss, buffer, *, precompute: bool, passes: int, state, threads: int = 1
+    cfg,
+    loss,
+    buffer,
+    *,
+    precompute: bool,
+    passes: int,
+    state,
+    threads: int = 1,
+    direct: bool = False,
 ) -> tuple[float, float]:
     """Seconds per minibatch update of one fit from ``state`` on ``threads`` torch threads, and
     the mean minibatch loss."""
@@ -101,7 +114,7 @@ def time_fit(
     optimizer.step = step
     torch.manual_seed(0)
     t0 = time.perf_counter()
-    metrics = dqn.fit(loss, optimizer, buffer, algo, precompute_targets=precompute)
+    metrics = dqn.fit(loss, optimizer, buffer, algo, precompute_targets=precompute, direct=direct)
     elapsed = time.perf_counter() - t0
     return elapsed / updates, metrics["losses/loss"]
 
@@ -130,12 +143,17 @@ def main(argv: list[str] | None = None) -> int:
         cfg, loss, buffer = setup(args.env, algo_name, args.num_envs)
         state = {"loss": copy.deepcopy(loss.state_dict())}
         # before: the target network per minibatch, on the 2 threads the env's OpenMP kernel
-        # left torch at before c2t_env.torch_env put it back; then each change alone
-        cases = {"before": (False, 2), "threads_1": (False, 1), "after": (True, 1)}
+        # left torch at before c2t_env.torch_env put it back; then each change in turn
+        cases = {
+            "before": (False, 2, False),
+            "threads_1": (False, 1, False),
+            "targets_once": (True, 1, False),
+            "direct": (True, 1, True),
+        }
         times: dict[str, list[float]] = {c: [] for c in cases}
         losses: dict[str, float] = {}
         for _ in range(args.repeats):
-            for case, (precompute, threads) in cases.items():
+            for case, (precompute, threads, direct) in cases.items():
                 per_update, mean_loss = time_fit(
                     cfg,
                     loss,
@@ -144,26 +162,28 @@ def main(argv: list[str] | None = None) -> int:
                     passes=args.passes,
                     state=state,
                     threads=threads,
+                    direct=direct,
                 )
                 times[case].append(per_update)
                 losses[case] = mean_loss
-        old, mid, new = (statistics.median(times[c]) for c in cases)
+        ms = {c: statistics.median(times[c]) * 1e3 for c in cases}
         row = {
             "algo": algo_name,
             "buffer_steps": len(buffer),
-            "old_ms_per_update": old * 1e3,
-            "threads_1_ms_per_update": mid * 1e3,
-            "new_ms_per_update": new * 1e3,
-            "speedup": old / new,
-            "old_mean_loss": losses["before"],
-            "new_mean_loss": losses["after"],
+            "ms_per_update": ms,
+            "speedup_direct_vs_targets_once": ms["targets_once"] / ms["direct"],
+            "speedup_direct_vs_before": ms["before"] / ms["direct"],
+            "mean_loss": losses,
+            "direct_loss_identical": losses["direct"] == losses["targets_once"],
             "all_ms": {c: [t * 1e3 for t in v] for c, v in times.items()},
         }
         rows.append(row)
         print(
-            f"{algo_name:18s} before {old * 1e3:6.2f} ms/update, 1 thread {mid * 1e3:6.2f}, "
-            f"+ targets once {new * 1e3:6.2f} ({old / new:.2f}x); mean loss "
-            f"{losses['before']:.6g} vs {losses['after']:.6g}",
+            f"{algo_name:18s} before {ms['before']:6.2f} ms/update, 1 thread "
+            f"{ms['threads_1']:6.2f}, + targets once {ms['targets_once']:6.2f}, + direct loss "
+            f"{ms['direct']:6.2f} ({row['speedup_direct_vs_targets_once']:.2f}x over targets "
+            f"once, {row['speedup_direct_vs_before']:.2f}x over before); mean loss "
+            f"{losses['before']:.6g} / {losses['targets_once']:.6g} / {losses['direct']:.6g}",
             flush=True,
         )
     if args.no_write:
@@ -171,15 +191,17 @@ def main(argv: list[str] | None = None) -> int:
     path = write_results("dqn_fit", meta, rows)
     table = [
         "| algo | buffer steps | ms/update before (target per minibatch, 2 threads) | "
-        "1 thread | 1 thread + targets once | speed-up | mean loss (before / after) |",
-        "|---|---|---|---|---|---|---|",
+        "1 thread | + targets once | + direct loss | direct vs targets once | direct vs before "
+        "| mean loss (before / targets once / direct) |",
+        "|---|---|---|---|---|---|---|---|---|",
     ]
     for r in rows:
+        ms, loss = r["ms_per_update"], r["mean_loss"]
         table.append(
-            f"| {r['algo']} | {r['buffer_steps']} | {r['old_ms_per_update']:.2f} | "
-            f"{r['threads_1_ms_per_update']:.2f} | {r['new_ms_per_update']:.2f} | "
-            f"{r['speedup']:.2f}× | "
-            f"{r['old_mean_loss']:.4g} / {r['new_mean_loss']:.4g} |"
+            f"| {r['algo']} | {r['buffer_steps']} | {ms['before']:.2f} | {ms['threads_1']:.2f} | "
+            f"{ms['targets_once']:.2f} | {ms['direct']:.2f} | "
+            f"{r['speedup_direct_vs_targets_once']:.2f}× | {r['speedup_direct_vs_before']:.2f}× | "
+            f"{loss['before']:.4g} / {loss['targets_once']:.6g} / {loss['direct']:.6g} |"
         )
     append_block(
         "dqn_fit",

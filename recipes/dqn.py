@@ -609,7 +609,13 @@ def _check(algo: DictConfig) -> None:
 
 
 def fit(
-    loss_module, optimizer, buffer, algo: DictConfig, *, precompute_targets: bool = True
+    loss_module,
+    optimizer,
+    buffer,
+    algo: DictConfig,
+    *,
+    precompute_targets: bool = True,
+    direct: bool = True,
 ) -> dict[str, float]:
     """One iteration's updates, as the authors' ``train_network``: ``replay_sample``
     transitions drawn without replacement, the last ``validation_split`` of them held out, up to
@@ -618,7 +624,12 @@ def fit(
 
     ``precompute_targets`` computes the sample's TD targets once (the target network is fixed
     for the iteration; :func:`_with_targets`); ``False`` runs the target network on every
-    minibatch, the slower path kept for comparison (``benchmarks/dqn_fit.py``).
+    minibatch, the slower path kept for comparison (``benchmarks/dqn_fit.py``). ``direct``
+    (with precomputed targets and without double DQN) also computes the TD(0) targets once and
+    each minibatch's loss from plain tensors (:func:`_td_loss`), the same operations as
+    ``DQNLoss`` on the same tensors without its per-call TensorDict work: the same losses and
+    weights bit for bit (``tests/recipes/test_dqn.py``); ``False`` calls the loss module on each
+    minibatch.
     """
     n = len(buffer)
     take = min(int(algo.replay_sample), n)
@@ -628,6 +639,8 @@ def fit(
     n_val = int(take * float(algo.validation_split))
     train, val = sample[: take - n_val], sample[take - n_val :]
     batch = min(int(algo.batch_size), max(len(train), 1))
+    if direct and precompute_targets and _direct_loss_applies(loss_module, sample):
+        return _fit_direct(loss_module, optimizer, sample, take - n_val, batch, algo)
     best, stale, passes, losses = math.inf, 0, 0, []
     for _ in range(int(algo.epochs)):
         passes += 1
@@ -649,6 +662,81 @@ def fit(
             stale += 1
             if stale >= int(algo.patience):
                 break
+    return {
+        "losses/loss": float(np.mean(losses)) if losses else math.nan,
+        "losses/val_loss": best,
+        "charts/passes": passes,
+    }
+
+
+def _direct_loss_applies(loss_module, sample=None) -> bool:
+    """Whether :func:`_fit_direct` computes what ``loss_module`` does (on ``sample``, where
+    given): one-step targets from a fixed target network (no double DQN), rewards as they are,
+    a mean over the batch, and no loss mask in the sample."""
+    estimator = loss_module.value_estimator
+    masked = sample is not None and any(
+        key in sample.keys(True) for key in loss_module._loss_mask_keys()
+    )
+    return (
+        not loss_module.double_dqn
+        and not getattr(estimator, "average_rewards", False)
+        and loss_module.reduction == "mean"
+        and loss_module.action_space == "categorical"
+        and not masked
+    )
+
+
+def _td_loss(net, loss_function: str, obs, action, target) -> torch.Tensor:
+    """``DQNLoss``'s loss of a minibatch from plain tensors: the Q-value of the taken action
+    against its TD target, ``loss_function``'s distance, the mean."""
+    from torchrl.objectives.utils import _select_action_value, distance_loss
+
+    pred = _select_action_value("categorical", action, net(obs))
+    return distance_loss(pred, target, loss_function).mean()
+
+
+def _fit_direct(loss_module, optimizer, sample, n_train: int, batch: int, algo) -> dict:
+    """:func:`fit`'s passes with the TD(0) targets computed once for the whole sample (they
+    depend on the rewards, the done flags and the fixed target values only) and each loss by
+    :func:`_td_loss` on slices of the sample's tensors, inside one swap of the online
+    parameters into the network (``DQNLoss`` swaps them in on every call)."""
+    tk = loss_module.tensor_keys
+    with torch.no_grad():
+        target = loss_module.value_estimator.value_estimate(sample.clone(False)).squeeze(-1)
+    obs = sample.get(loss_module.value_network.in_keys[0])
+    action = sample.get(tk.action)
+    parts = [(x[:n_train], x[n_train:]) for x in (obs, action, target)]
+    (obs_t, obs_v), (act_t, act_v), (tgt_t, tgt_v) = parts
+    net = loss_module.value_network[0].module  # the Q-network (make_qnet's first module)
+    how = loss_module.loss_function
+    n_val = len(obs_v)
+    best, stale, passes, losses = math.inf, 0, 0, []
+    with loss_module.value_network_params.to_module(
+        loss_module.value_network, preserve_module_state=False
+    ):
+        for _ in range(int(algo.epochs)):
+            passes += 1
+            for lo in range(0, n_train, batch):
+                hi = lo + batch
+                loss = _td_loss(net, how, obs_t[lo:hi], act_t[lo:hi], tgt_t[lo:hi])
+                optimizer.zero_grad()
+                loss.backward()
+                if float(algo.max_grad_norm) > 0:
+                    torch.nn.utils.clip_grad_norm_(
+                        loss_module.parameters(), float(algo.max_grad_norm)
+                    )
+                optimizer.step()
+                losses.append(float(loss.detach()))
+            if n_val == 0 or int(algo.patience) == 0:
+                continue
+            with torch.no_grad():
+                val_loss = float(_td_loss(net, how, obs_v, act_v, tgt_v))
+            if val_loss < best:
+                best, stale = val_loss, 0
+            else:
+                stale += 1
+                if stale >= int(algo.patience):
+                    break
     return {
         "losses/loss": float(np.mean(losses)) if losses else math.nan,
         "losses/val_loss": best,

@@ -173,6 +173,60 @@ def test_targets_computed_once_give_the_per_minibatch_loss(algo):
     assert _with_targets(double, sample) is sample
 
 
+@pytest.mark.parametrize(
+    "algo, extra",
+    [
+        ("mplight", ()),
+        ("presslight", ("algo.loss=smooth_l1",)),
+        ("advanced_colight", ("algo.max_grad_norm=0.5",)),
+        ("attendlight", ()),
+    ],
+)
+def test_direct_fit_is_the_loss_modules_bit_for_bit(algo, extra):
+    """fit's direct path (targets once, each loss from plain tensors) gives the very losses,
+    passes and weights of calling DQNLoss on every minibatch, early stop included; double DQN
+    keeps the loss module's path."""
+    import copy
+
+    from torchrl.data import LazyTensorStorage, ReplayBuffer
+
+    from recipes import dqn
+
+    cfg = tiny_cfg(f"algo={algo}", *extra)
+    env, _ = make_env(cfg, seed=0)
+    qnet = make_qnet(env, cfg.algo)
+    loss = make_loss(qnet, env, cfg.algo)
+    assert dqn._direct_loss_applies(loss)
+    with torch.no_grad():
+        for x in loss.target_value_network_params.values(True, True):
+            if x.is_floating_point():
+                x.add_(0.05 * torch.randn_like(x))
+        batch = env.rollout(30, qnet).reshape(-1)
+    buffer = ReplayBuffer(storage=LazyTensorStorage(100))
+    buffer.extend(batch.exclude(("next", GROUP, "episode_reward")))
+    algo_cfg = OmegaConf.merge(
+        cfg.algo, {"replay_sample": 30, "batch_size": 4, "epochs": 12, "patience": 2}
+    )
+    state = copy.deepcopy(loss.state_dict())
+    start = {k: v.clone() for k, v in loss.value_network_params.items(True, True)}
+    results = {}
+    for direct in (False, True):
+        loss.load_state_dict(state)
+        optimizer = torch.optim.Adam(loss.value_network_params.values(True, True), lr=0.01)
+        torch.manual_seed(3)
+        metrics = dqn.fit(loss, optimizer, buffer, algo_cfg, direct=direct)
+        weights = {k: v.clone() for k, v in loss.value_network_params.items(True, True)}
+        results[direct] = metrics, weights
+    (old, old_w), (new, new_w) = results[False], results[True]
+    assert new == old and old["charts/passes"] > 1
+    assert old_w.keys() == new_w.keys()
+    for key in old_w:
+        assert torch.equal(old_w[key], new_w[key]), key
+    assert any(not torch.equal(old_w[k], v) for k, v in start.items())  # it learnt
+    double = make_loss(qnet, env, OmegaConf.merge(cfg.algo, {"double_dqn": True}))
+    assert not dqn._direct_loss_applies(double)
+
+
 def test_frap_is_equivariant_to_phase_order():
     """FRAP scores a phase by its own movements: swapping two phases' movements swaps their Q."""
     torch.manual_seed(0)
