@@ -52,7 +52,8 @@ whole suite in minutes, for tests. ``--budget paper`` is the real one (hours per
 cores); run seeds of one suite in separate processes if there are cores to spare (they share the
 cache).
 
-``--combine-with benchmarks/results`` adds a stored run's seeds to this one's (main and curves):
+``--combine-with benchmarks/results`` adds a stored run's seeds to this one's (main, curves and
+ablation):
 ``--seeds 3 4`` beside a stored run of seeds 0-2 trains 3 and 4 and shows seeds 0-4, but only if
 every controller and at least one stored training come out identical here: a stored seed also
 in ``--seeds``, or any stored training this ``--out``'s cache holds at this code (train one first,
@@ -63,8 +64,8 @@ scenario, a method left out) are kept, and this run's rows the stored run lacks 
 row keeps its own seeds (the main table's ``seeds`` column).
 
 ``--methods 'Advanced-CoLight' 'MAPPO c2t'`` trains only those methods of the main and scale
-suites (the controllers always run); ``--from-cache`` trains nothing, and the main and curves
-tables hold the trainings the cache has (each row with the seeds found), e.g. those run by
+suites (the controllers always run); ``--from-cache`` trains nothing, and the main, curves and
+ablation tables hold the trainings the cache has (each row with the seeds found), e.g. those run by
 separate processes through :class:`Runner`; both combine with ``--combine-with``.
 """
 
@@ -923,11 +924,13 @@ def _overall_mask_rate(series: dict | None) -> float | None:
 
 def suite_ablation(r: Runner, seeds: tuple[int, ...]) -> SuiteResult:
     """Figure ablation_bars: the C2T reward with one part removed at a time."""
+    return render_ablation(r, rows_ablation(r, seeds), seeds)
+
+
+def rows_ablation(r: Runner, seeds: tuple[int, ...]) -> list[dict]:
+    """The ablation's rows, ``{scenario, arm, runs, seeds}``: ``runs`` one evaluation per seed."""
     scenario = r.scenarios.ablation
     scorer = r.scorer(scenario)
-    keys = ("att", "awt", "ttc_p10", "harsh_brakes_per_km", "oscillation")
-    header = ["arm", *(HEAD[k] for k in keys)]
-    body, rows = [], []
     arms = {"MAPPO ext": ["reward=ext"]}
     arms.update(
         {
@@ -935,12 +938,27 @@ def suite_ablation(r: Runner, seeds: tuple[int, ...]) -> SuiteResult:
             for label, over in ABLATIONS.items()
         }
     )
-    for label, reward in arms.items():
-        runs = [r.train(scenario, s, reward)["eval"] for s in seeds]
-        v = _rows_mean(runs, keys)
-        body.append([label, *(_cell(v[k]) for k in keys)])
-        rows.append({"arm": label, "runs": runs})
+    return [
+        {
+            "scenario": scenario,
+            "arm": label,
+            "runs": [r.train(scenario, s, reward)["eval"] for s in seeds],
+            "seeds": list(seeds),
+        }
+        for label, reward in arms.items()
+    ]
+
+
+def render_ablation(r: Runner, rows: list[dict], seeds: tuple[int, ...]) -> SuiteResult:
+    """The ablation's table and bar chart from its rows (``{arm, runs}``)."""
+    keys = ("att", "awt", "ttc_p10", "harsh_brakes_per_km", "oscillation")
+    header = ["arm", "seeds", *(HEAD[k] for k in keys)]
+    body = []
+    for row in rows:
+        v = _rows_mean(row["runs"], keys)
+        body.append([row["arm"], str(len(row["runs"])), *(_cell(v[k]) for k in keys)])
     figure = r.out / f"{r.key('ablation')}.png"
+    scenario = r.scenarios.ablation
     plot_bars(rows, keys[:3], figure, f"C2T ablation on {scenario} ({_n_seeds(seeds)})")
     return SuiteResult("ablation", [_table(header, body)], rows, [figure])
 
@@ -1075,6 +1093,15 @@ COMBINABLE = {
         lambda row: row["method"],
         (*CONTROLLERS, *MAIN_METHODS),
         lambda row: row["method"] in CONTROLLERS,  # a controller's one evaluation
+    ),
+    "ablation": Combinable(
+        ("arm",),
+        "runs",
+        None,
+        rows_ablation,
+        render_ablation,
+        lambda row: row["arm"],
+        ("MAPPO ext", *ABLATIONS),
     ),
     "curves": Combinable(
         ("scenario", "reward"),
@@ -1239,9 +1266,9 @@ class StoredRun:
             by_seed.update(zip(_row_seeds(row, seeds), row[how.runs_key], strict=True))
             union = sorted(by_seed)
             merged[name] = {**row, how.runs_key: [by_seed[s] for s in union], "seeds": union}
-        scenarios = list(dict.fromkeys(row["scenario"] for row in merged.values()))
+        scenarios = list(dict.fromkeys(row.get("scenario") for row in merged.values()))
         out = sorted(
-            merged.values(), key=lambda row: (scenarios.index(row["scenario"]), how.rank(row))
+            merged.values(), key=lambda row: (scenarios.index(row.get("scenario")), how.rank(row))
         )
         shown = tuple(sorted({s for row in out for s in row.get("seeds", ())} or set(seeds)))
         info = {
@@ -1644,7 +1671,7 @@ def main(argv: list[str] | None = None) -> int:
     parser.add_argument(
         "--combine-with",
         metavar="PATH",
-        help="add the seeds of a stored run of the suite (main, curves) to this run's: a "
+        help="add the seeds of a stored run of the suite (main, curves, ablation) to this run's: a "
         "results folder (benchmarks/results holds paper_suite_<suite>.json), a suite's --out or "
         "a results JSON; refused unless it has the same budget, every controller comes out "
         "identical here and so does at least one of its trainings (a seed also in --seeds, or "
@@ -1661,7 +1688,7 @@ def main(argv: list[str] | None = None) -> int:
     parser.add_argument(
         "--from-cache",
         action="store_true",
-        help="train nothing: the main and curves tables hold the trainings --out's cache has "
+        help="train nothing: the main, curves and ablation tables hold the trainings --out's cache has "
         "(e.g. run by other processes), each row with the seeds found; with --combine-with, "
         "added to the stored rows",
     )

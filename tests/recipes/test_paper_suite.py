@@ -394,8 +394,8 @@ def test_a_stored_run_that_cannot_combine_is_refused_before_anything_runs(stored
     before = sorted((fresh / "cache").iterdir())
     with pytest.raises(paper_suite.SuiteError, match=r"none of the trainings .* has been rerun"):
         _combine(fresh, store, seeds=(2,))
-    with pytest.raises(paper_suite.SuiteError, match="ablation has no per-seed runs"):
-        _combine(fresh, store, suites=("ablation",))
+    with pytest.raises(paper_suite.SuiteError, match="stress has no per-seed runs"):
+        _combine(fresh, store, suites=("stress",))
     with pytest.raises(paper_suite.SuiteError, match="does not exist"):
         _combine(fresh, tmp_path / "nowhere")
     with pytest.raises(
@@ -489,6 +489,23 @@ def test_bad_methods_and_from_cache_are_named(tmp_path):
         run(suites=["main", "curves"], methods=("MAPPO ext",))
     with pytest.raises(paper_suite.SuiteError, match="drop --no-rl-baselines"):
         run(methods=("CoLight",), rl_baselines=False)
-    with pytest.raises(paper_suite.SuiteError, match="not ablation"):
-        run(suites=["ablation"], from_cache=True)
+    with pytest.raises(paper_suite.SuiteError, match="not stress"):
+        run(suites=["stress"], from_cache=True)
     assert not (tmp_path / "cache").exists() or not any((tmp_path / "cache").iterdir())
+
+
+def test_ablation_seeds_combine(quick, tmp_path):
+    """The ablation's stored seeds add to this run's as the main suite's do: seed 1 rerun
+    beside a stored run of seeds 0 and 1 gives its table, each arm checked at both seeds."""
+    out = tmp_path / "out"
+    shutil.copytree(quick[0], out)
+    kw = dict(budget="quick", out=out, write=False, log=lambda m: None)
+    first = paper_suite.run_suites(["ablation"], seeds=(0, 1), **kw)
+    shutil.copy(out / "ablation.json", tmp_path / "paper_suite_ablation.json")
+    again = paper_suite.run_suites(["ablation"], seeds=(1,), combine_with=tmp_path, **kw)
+    assert again["ablation"].tables == first["ablation"].tables
+    table = again["ablation"].tables[0]
+    assert _header(table)[:2] == ["arm", "seeds"] and set(_column(table, 1)) == {"2"}
+    data = json.loads((out / "ablation.json").read_text())
+    arms = 1 + len(paper_suite.ABLATIONS)
+    assert data["seeds"] == [0, 1] and data["combined_with"]["runs_checked"]["trained"] == 2 * arms
