@@ -13,8 +13,9 @@ fit, not the simulation, is most of a round's time. Three changes made it cheape
   before Keras' ``fit``) instead of once per minibatch;
 * direct loss: the TD(0) targets computed once for the sample too, and each minibatch's loss
   from plain tensor slices inside one swap of the online parameters, instead of a ``DQNLoss``
-  call (TensorDict copies, parameter swaps, key lookups) per minibatch; the same losses and
-  weights bit for bit (``tests/recipes/test_dqn.py``).
+  call (TensorDict copies, parameter swaps, key lookups) per minibatch, and Adam's multi-tensor
+  update in place of its loop per parameter; the same losses and weights bit for bit
+  (``tests/recipes/test_dqn.py``).
 
 For each algo: one batch collected under the untrained epsilon-greedy policy fills the buffer,
 then each case fits from the same initial network and optimizer state (``--passes`` passes, no
@@ -101,7 +102,7 @@ def time_fit(
 
     torch.set_num_threads(threads)
     loss.load_state_dict(state["loss"])
-    optimizer = torch.optim.Adam(loss.value_network_params.values(True, True), lr=cfg.algo.lr)
+    optimizer = dqn.make_optimizer(loss, cfg.algo, foreach=direct)
     algo = OmegaConf.merge(cfg.algo, {"epochs": passes, "patience": 0})
     updates = 0
     original = optimizer.step

@@ -1688,9 +1688,9 @@ def main(argv: list[str] | None = None) -> int:
     parser.add_argument(
         "--from-cache",
         action="store_true",
-        help="train nothing: the main, curves and ablation tables hold the trainings --out's cache has "
-        "(e.g. run by other processes), each row with the seeds found; with --combine-with, "
-        "added to the stored rows",
+        help="train nothing: the main, curves and ablation tables hold the trainings --out's "
+        "cache has (e.g. run by other processes), each row with the seeds found; with "
+        "--combine-with, added to the stored rows",
     )
     args = parser.parse_args(argv)
     try:

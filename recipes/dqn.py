@@ -669,6 +669,15 @@ def fit(
     }
 
 
+def make_optimizer(loss_module, algo: DQNAlgoConfig | DictConfig, *, foreach: bool = True):
+    """Adam over the online network's parameters at ``algo.lr``. ``foreach`` updates all the
+    parameters in a few multi-tensor operations instead of a loop per parameter: the same
+    arithmetic in the same order, so the same weights bit for bit (``tests/recipes/test_dqn.py``),
+    and fewer operator calls for these small networks."""
+    params = loss_module.value_network_params.values(True, True)
+    return torch.optim.Adam(params, lr=float(algo.lr), foreach=foreach)
+
+
 def _direct_loss_applies(loss_module, sample=None) -> bool:
     """Whether :func:`_fit_direct` computes what ``loss_module`` does (on ``sample``, where
     given): one-step targets from a fixed target network (no double DQN), rewards as they are,
@@ -769,7 +778,7 @@ def train(cfg: DictConfig, out_dir: str | Path | None = None) -> TrainResult:
     qnet = make_qnet(env, algo)
     policy, greedy = make_policy(qnet, env, algo)
     loss_module = make_loss(qnet, env, algo)
-    optimizer = torch.optim.Adam(loss_module.value_network_params.values(True, True), lr=algo.lr)
+    optimizer = make_optimizer(loss_module, algo)
     buffer = ReplayBuffer(storage=LazyTensorStorage(int(algo.buffer_size)))
     # the online parameters at the start of the last target_lag iterations; the oldest is the
     # target (the authors' q_network_bar of round max(r - UPDATE_Q_BAR_FREQ, 0))

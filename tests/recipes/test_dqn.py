@@ -183,9 +183,10 @@ def test_targets_computed_once_give_the_per_minibatch_loss(algo):
     ],
 )
 def test_direct_fit_is_the_loss_modules_bit_for_bit(algo, extra):
-    """fit's direct path (targets once, each loss from plain tensors) gives the very losses,
-    passes and weights of calling DQNLoss on every minibatch, early stop included; double DQN
-    keeps the loss module's path."""
+    """fit's direct path (targets once, each loss from plain tensors) with the recipe's
+    multi-tensor Adam gives the very losses, passes and weights of calling DQNLoss on every
+    minibatch with a loop-per-parameter Adam, early stop included; double DQN keeps the loss
+    module's path."""
     import copy
 
     from torchrl.data import LazyTensorStorage, ReplayBuffer
@@ -210,9 +211,10 @@ def test_direct_fit_is_the_loss_modules_bit_for_bit(algo, extra):
     state = copy.deepcopy(loss.state_dict())
     start = {k: v.clone() for k, v in loss.value_network_params.items(True, True)}
     results = {}
-    for direct in (False, True):
+    algo_cfg.lr = 0.01
+    for direct in (False, True):  # the loss module and a loop-per-parameter Adam, or the recipe's
         loss.load_state_dict(state)
-        optimizer = torch.optim.Adam(loss.value_network_params.values(True, True), lr=0.01)
+        optimizer = dqn.make_optimizer(loss, algo_cfg, foreach=direct)
         torch.manual_seed(3)
         metrics = dqn.fit(loss, optimizer, buffer, algo_cfg, direct=direct)
         weights = {k: v.clone() for k, v in loss.value_network_params.items(True, True)}
