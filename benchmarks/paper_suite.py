@@ -950,7 +950,7 @@ def rows_ablation(r: Runner, seeds: tuple[int, ...]) -> list[dict]:
 
 
 def render_ablation(r: Runner, rows: list[dict], seeds: tuple[int, ...]) -> SuiteResult:
-    """The ablation's table and bar chart from its rows (``{arm, runs}``)."""
+    """The ablation's table and bar chart from its rows (``{arm, runs}``, a run per seed)."""
     keys = ("att", "awt", "ttc_p10", "harsh_brakes_per_km", "oscillation")
     header = ["arm", "seeds", *(HEAD[k] for k in keys)]
     body = []
@@ -1065,7 +1065,7 @@ class Combinable:
     compared: tuple[str, ...] | None  # the keys of a run that must agree (prefixes; None: all)
     rows: Callable[[Runner, tuple[int, ...]], list[dict]]  # the suite's rows at some seeds
     render: Callable[[Runner, list[dict], tuple[int, ...]], SuiteResult]  # its tables from rows
-    method: Callable[[dict], str]  # the row's method (a label of MAIN_METHODS, or a controller)
+    method: Callable[[dict], str]  # the row's method (what --methods names), or arm
     order: tuple[str, ...]  # the methods in the table's order, per scenario
     seed_free: Callable[[dict], bool] = lambda row: False  # one run whatever the seeds
 
