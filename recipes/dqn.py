@@ -641,21 +641,34 @@ def fit(
     batch = min(int(algo.batch_size), max(len(train), 1))
     if direct and precompute_targets and _direct_loss_applies(loss_module, sample):
         return _fit_direct(loss_module, optimizer, sample, take - n_val, batch, algo)
+    return _passes(
+        loss_module,
+        optimizer,
+        algo,
+        range(0, len(train), batch),
+        lambda lo: loss_module(train[lo : lo + batch])["loss"],
+        (lambda: loss_module(val.clone())["loss"]) if n_val else None,
+    )
+
+
+def _passes(loss_module, optimizer, algo, starts, minibatch_loss, held_out_loss) -> dict:
+    """:func:`fit`'s passes: per pass, an update on the minibatch loss at each of ``starts``,
+    then the held-out loss (None: no held-out part) for the early stop."""
     best, stale, passes, losses = math.inf, 0, 0, []
     for _ in range(int(algo.epochs)):
         passes += 1
-        for lo in range(0, len(train), batch):
-            loss = loss_module(train[lo : lo + batch])["loss"]
+        for lo in starts:
+            loss = minibatch_loss(lo)
             optimizer.zero_grad()
             loss.backward()
             if float(algo.max_grad_norm) > 0:
                 torch.nn.utils.clip_grad_norm_(loss_module.parameters(), float(algo.max_grad_norm))
             optimizer.step()
             losses.append(float(loss.detach()))
-        if n_val == 0 or int(algo.patience) == 0:
+        if held_out_loss is None or int(algo.patience) == 0:
             continue
         with torch.no_grad():
-            val_loss = float(loss_module(val.clone())["loss"])
+            val_loss = float(held_out_loss())
         if val_loss < best:
             best, stale = val_loss, 0
         else:
@@ -718,39 +731,19 @@ def _fit_direct(loss_module, optimizer, sample, n_train: int, batch: int, algo) 
     (obs_t, obs_v), (act_t, act_v), (tgt_t, tgt_v) = parts
     net = loss_module.value_network[0].module  # the Q-network (make_qnet's first module)
     how = loss_module.loss_function
-    n_val = len(obs_v)
-    best, stale, passes, losses = math.inf, 0, 0, []
     with loss_module.value_network_params.to_module(
         loss_module.value_network, preserve_module_state=False
     ):
-        for _ in range(int(algo.epochs)):
-            passes += 1
-            for lo in range(0, n_train, batch):
-                hi = lo + batch
-                loss = _td_loss(net, how, obs_t[lo:hi], act_t[lo:hi], tgt_t[lo:hi])
-                optimizer.zero_grad()
-                loss.backward()
-                if float(algo.max_grad_norm) > 0:
-                    torch.nn.utils.clip_grad_norm_(
-                        loss_module.parameters(), float(algo.max_grad_norm)
-                    )
-                optimizer.step()
-                losses.append(float(loss.detach()))
-            if n_val == 0 or int(algo.patience) == 0:
-                continue
-            with torch.no_grad():
-                val_loss = float(_td_loss(net, how, obs_v, act_v, tgt_v))
-            if val_loss < best:
-                best, stale = val_loss, 0
-            else:
-                stale += 1
-                if stale >= int(algo.patience):
-                    break
-    return {
-        "losses/loss": float(np.mean(losses)) if losses else math.nan,
-        "losses/val_loss": best,
-        "charts/passes": passes,
-    }
+        return _passes(
+            loss_module,
+            optimizer,
+            algo,
+            range(0, n_train, batch),
+            lambda lo: _td_loss(
+                net, how, obs_t[lo : lo + batch], act_t[lo : lo + batch], tgt_t[lo : lo + batch]
+            ),
+            (lambda: _td_loss(net, how, obs_v, act_v, tgt_v)) if len(obs_v) else None,
+        )
 
 
 def train(cfg: DictConfig, out_dir: str | Path | None = None) -> TrainResult:
