@@ -1595,7 +1595,7 @@ def run_suites(
             stored_note = (
                 f"; seeds {', '.join(map(str, combined['seeds']))} from commit "
                 f"{combined['commit']} ({Path(combined['file']).name}), after {n_trained} of its "
-                f"training{'s' if n_trained != 1 else ''}"
+                "trainings"
                 f"{f' and {n_free} controller runs' if n_free else ''} came out identical here"
             )
         timing = _table(
