@@ -142,6 +142,8 @@ RL_C2T = {"Advanced-CoLight + c2t": "advanced_colight"}
 MAIN_METHODS = (*RL_BASELINES, *RL_C2T, "MAPPO ext", "MAPPO c2t")
 #: The trained methods of the scale suite (the zero-shot rows follow MAPPO ext and c2t).
 SCALE_METHODS = ("Advanced-CoLight", *RL_C2T, "MAPPO ext", "MAPPO c2t")
+#: The methods trained on the C2T reward (the others on the env's own).
+C2T_METHODS = {*RL_C2T, "MAPPO c2t"}
 #: The ablation's arms: label -> reward config overrides.
 ABLATIONS = {
     "C2T (full)": ["reward=c2t"],
@@ -564,6 +566,21 @@ def suite_main(r: Runner, seeds: tuple[int, ...]) -> SuiteResult:
     return render_main(r, rows_main(r, seeds), seeds)
 
 
+def _trainings(
+    r: Runner, scenario: str, methods: tuple[str, ...]
+) -> dict[str, tuple[list[str], str]]:
+    """The training of each of ``methods`` that ``r`` runs: label -> (the reward and algo
+    overrides, the recipe). The scenario's scorer is made only where a C2T method needs it."""
+    wanted = [m for m in methods if r.wants(m)]
+    scorer = r.scorer(scenario) if set(wanted) & C2T_METHODS else None
+    out = {}
+    for label in wanted:
+        reward = _c2t(scorer) if label in C2T_METHODS else ["reward=ext"]
+        algo = RL_BASELINES.get(label) or RL_C2T.get(label)
+        out[label] = ([f"algo={algo}", *reward], "dqn") if algo else (reward, "mappo")
+    return out
+
+
 def rows_main(r: Runner, seeds: tuple[int, ...]) -> list[dict]:
     """The main suite's rows, ``{scenario, method, runs, paper}``: ``runs`` one evaluation
     per seed (one in all for a controller)."""
@@ -572,20 +589,8 @@ def rows_main(r: Runner, seeds: tuple[int, ...]) -> list[dict]:
         methods: dict[str, list[dict]] = {}
         for label, name in CONTROLLERS.items():
             methods[label] = [r.controller(name, scenario)]
-        wanted = [m for m in MAIN_METHODS if r.wants(m)]
-        scorer = r.scorer(scenario) if any("c2t" in m for m in wanted) else None
-        for label in wanted:
-            if label in RL_BASELINES:
-                algo, reward, recipe = RL_BASELINES[label], ["reward=ext"], "dqn"
-            elif label in RL_C2T:
-                algo, reward, recipe = RL_C2T[label], _c2t(scorer), "dqn"
-            else:
-                algo, recipe = None, "mappo"
-                reward = ["reward=ext"] if label == "MAPPO ext" else _c2t(scorer)
-            extra = [f"algo={algo}"] if algo else []
-            methods[label] = [
-                r.train(scenario, s, [*extra, *reward], recipe=recipe)["eval"] for s in seeds
-            ]
+        for label, (overrides, recipe) in _trainings(r, scenario, MAIN_METHODS).items():
+            methods[label] = [r.train(scenario, s, overrides, recipe=recipe)["eval"] for s in seeds]
         for label, runs in methods.items():
             paper = PAPER_MAIN.get(scenario, {}).get(
                 {"MAPPO ext": "ext", "MAPPO c2t": "c2t"}.get(label, "")
@@ -636,15 +641,9 @@ def suite_scale(r: Runner, seeds: tuple[int, ...]) -> SuiteResult:
         src_scorer = r.scorer(source)
         zero["c2t"] = [r.train(source, s, _c2t(src_scorer)) for s in seeds]
     for scenario in r.scenarios.scale:
-        wanted = [m for m in SCALE_METHODS if r.wants(m)]
-        scorer = r.scorer(scenario) if any("c2t" in m for m in wanted) else None
         methods: dict[str, list[dict]] = {"MaxPressure": [r.controller("maxpressure", scenario)]}
-        for label in wanted:  # the paper's New York rows: Advanced-CoLight, and C2T on top
-            reward = ["reward=ext"] if label in ("Advanced-CoLight", "MAPPO ext") else _c2t(scorer)
-            if label.startswith("Advanced-CoLight"):
-                overrides, recipe = ["algo=advanced_colight", *reward], "dqn"
-            else:
-                overrides, recipe = reward, "mappo"
+        # the paper's New York rows: Advanced-CoLight, and C2T on top
+        for label, (overrides, recipe) in _trainings(r, scenario, SCALE_METHODS).items():
             methods[label] = [r.train(scenario, s, overrides, recipe=recipe)["eval"] for s in seeds]
         for reward, runs in zero.items():
             methods[f"MAPPO {reward}, zero-shot from {source}"] = [

@@ -637,15 +637,16 @@ def fit(
     if precompute_targets:
         sample = _with_targets(loss_module, sample)
     n_val = int(take * float(algo.validation_split))
-    train, val = sample[: take - n_val], sample[take - n_val :]
-    batch = min(int(algo.batch_size), max(len(train), 1))
+    n_train = take - n_val
+    batch = min(int(algo.batch_size), max(n_train, 1))
     if direct and precompute_targets and _direct_loss_applies(loss_module, sample):
-        return _fit_direct(loss_module, optimizer, sample, take - n_val, batch, algo)
+        return _fit_direct(loss_module, optimizer, sample, n_train, batch, algo)
+    train, val = sample[:n_train], sample[n_train:]
     return _passes(
         loss_module,
         optimizer,
         algo,
-        range(0, len(train), batch),
+        range(0, n_train, batch),
         lambda lo: loss_module(train[lo : lo + batch])["loss"],
         (lambda: loss_module(val.clone())["loss"]) if n_val else None,
     )

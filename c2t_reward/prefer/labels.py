@@ -293,6 +293,7 @@ class LabelStore:
         except OSError as exc:
             raise LabelError(f"{self.path}: cannot open the label store: {exc}") from None
         if version != STORE_VERSION or tuple(columns) != _COLUMNS:
+            self._db.close()
             raise LabelError(
                 f"{self.path}: label store version {version!r} with columns {columns}, expected "
                 f"version {STORE_VERSION!r}"
