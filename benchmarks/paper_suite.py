@@ -52,8 +52,8 @@ whole suite in minutes, for tests. ``--budget paper`` is the real one (hours per
 cores); run seeds of one suite in separate processes if there are cores to spare (they share the
 cache).
 
-``--combine-with benchmarks/results`` adds a stored run's seeds to this one's (main, curves and
-ablation):
+``--combine-with benchmarks/results`` adds a stored run's seeds to this one's (main, scale,
+curves and ablation):
 ``--seeds 3 4`` beside a stored run of seeds 0-2 trains 3 and 4 and shows seeds 0-4, but only if
 every controller and at least one stored training come out identical here: a stored seed also
 in ``--seeds``, or any stored training this ``--out``'s cache holds at this code (train one first,
@@ -61,12 +61,12 @@ e.g. ``--suite main --main-scenarios jinan_1 --seeds 0``). Runs found in the cac
 before anything trains; a run that differs stops it, naming the row, seed and metric (this code
 no longer reproduces the stored runs). The stored rows this run does not make (another
 scenario, a method left out) are kept, and this run's rows the stored run lacks are added: each
-row keeps its own seeds (the main table's ``seeds`` column).
+row keeps its own seeds (the main and scale tables' ``seeds`` column).
 
 ``--methods 'Advanced-CoLight' 'MAPPO c2t'`` trains only those methods of the main and scale
-suites (the controllers always run); ``--from-cache`` trains nothing, and the main, curves and
-ablation tables hold the trainings the cache has (each row with the seeds found), e.g. those run by
-separate processes through :class:`Runner`; both combine with ``--combine-with``.
+suites (the controllers always run); ``--from-cache`` trains nothing, and the main, scale, curves
+and ablation tables hold the trainings the cache has (each row with the seeds found), e.g. those
+run by separate processes through :class:`Runner`; both combine with ``--combine-with``.
 """
 
 from __future__ import annotations
@@ -630,9 +630,14 @@ def render_main(r: Runner, rows: list[dict], seeds: tuple[int, ...]) -> SuiteRes
 
 def suite_scale(r: Runner, seeds: tuple[int, ...]) -> SuiteResult:
     """Table main_ny: MAPPO (and Advanced-CoLight) on the large networks, plus zero-shot."""
-    body, rows = [], []
-    keys = ("att", "aql", "awt", "ttc_p10", "harsh_brakes_per_km", "oscillation")
-    header = ["scenario", "method", *(HEAD[k] for k in keys), "paper ATT/AQL/AWT"]
+    return render_scale(r, rows_scale(r, seeds), seeds)
+
+
+def rows_scale(r: Runner, seeds: tuple[int, ...]) -> list[dict]:
+    """The scale suite's rows, ``{scenario, method, runs, paper}``: ``runs`` one evaluation
+    per seed (one in all for MaxPressure); a zero-shot row's runs are the main suite's first
+    scenario's policies of those seeds evaluated here (an ``{"error"}`` run where a policy's
+    observations do not fit the network)."""
     source = r.scenarios.main[0]
     zero = {}  # the source's policies, for the zero-shot rows (with their MAPPO rows)
     if r.wants("MAPPO ext"):
@@ -640,6 +645,7 @@ def suite_scale(r: Runner, seeds: tuple[int, ...]) -> SuiteResult:
     if r.wants("MAPPO c2t"):
         src_scorer = r.scorer(source)
         zero["c2t"] = [r.train(source, s, _c2t(src_scorer)) for s in seeds]
+    rows = []
     for scenario in r.scenarios.scale:
         methods: dict[str, list[dict]] = {"MaxPressure": [r.controller("maxpressure", scenario)]}
         # the paper's New York rows: Advanced-CoLight, and C2T on top
@@ -647,20 +653,37 @@ def suite_scale(r: Runner, seeds: tuple[int, ...]) -> SuiteResult:
             methods[label] = [r.train(scenario, s, overrides, recipe=recipe)["eval"] for s in seeds]
         for reward, runs in zero.items():
             methods[f"MAPPO {reward}, zero-shot from {source}"] = [
-                r.policy_eval(run, scenario) for run in runs
+                None if run["eval"] is None else r.policy_eval(run, scenario)  # None: not cached
+                for run in runs
             ]
         for label, runs in methods.items():
-            errors = [run["error"] for run in runs if "error" in run]
-            paper = PAPER_SCALE.get(label)
-            if errors:
-                cells = ["n/a"] * len(keys)
-                label = f"{label} ({errors[0]})"
-            else:
-                v = _rows_mean(runs, keys)
-                cells = [_cell(v[k]) for k in keys]
-            paper_cell = " / ".join(f"{x:g}" for x in paper) if paper else ""
-            body.append([scenario, label, *cells, paper_cell])
-            rows.append({"scenario": scenario, "method": label, "runs": runs, "paper": paper})
+            row = {"scenario": scenario, "method": label, "runs": runs}
+            row["paper"] = PAPER_SCALE.get(label)
+            if label != "MaxPressure":
+                row["seeds"] = list(seeds)  # a run per seed (rows combined may differ in them)
+            rows.append(row)
+    return rows
+
+
+def render_scale(r: Runner, rows: list[dict], seeds: tuple[int, ...]) -> SuiteResult:
+    """The scale suite's table from its rows (``{scenario, method, runs, paper}``); a row whose
+    runs failed shows the first error beside its method and n/a for its metrics."""
+    keys = ("att", "aql", "awt", "ttc_p10", "harsh_brakes_per_km", "oscillation")
+    header = ["scenario", "method", "seeds", *(HEAD[k] for k in keys), "paper ATT/AQL/AWT"]
+    body = []
+    for row in rows:
+        runs, label = row["runs"], row["method"]
+        errors = [run["error"] for run in runs if "error" in run]
+        if errors:
+            cells = ["n/a"] * len(keys)
+            label = f"{label} ({errors[0]})"
+        else:
+            v = _rows_mean(runs, keys)
+            cells = [_cell(v[k]) for k in keys]
+        paper = row.get("paper")
+        paper_cell = " / ".join(f"{x:g}" for x in paper) if paper else ""
+        n_runs = "-" if row["method"] == "MaxPressure" else str(len(runs))  # seed-free
+        body.append([row["scenario"], label, n_runs, *cells, paper_cell])
     return SuiteResult("scale", [_table(header, body)], rows)
 
 
@@ -1065,8 +1088,9 @@ class Combinable:
     rows: Callable[[Runner, tuple[int, ...]], list[dict]]  # the suite's rows at some seeds
     render: Callable[[Runner, list[dict], tuple[int, ...]], SuiteResult]  # its tables from rows
     method: Callable[[dict], str]  # the row's method (what --methods names), or arm
-    order: tuple[str, ...]  # the methods in the table's order, per scenario
+    order: tuple[str, ...]  # the rows' places in the table's order, per scenario
     seed_free: Callable[[dict], bool] = lambda row: False  # one run whatever the seeds
+    place: Callable[[dict], str] | None = None  # the row's entry of ``order`` (None: method)
 
     def name(self, row: dict) -> tuple:
         """The row's name (its ``ident`` fields)."""
@@ -1077,9 +1101,9 @@ class Combinable:
         return " ".join(map(str, self.name(row)))
 
     def rank(self, row: dict) -> int:
-        """The row's place among its scenario's rows (unknown methods last)."""
-        method = self.method(row)
-        return self.order.index(method) if method in self.order else len(self.order)
+        """The row's place among its scenario's rows (unknown ones last)."""
+        place = (self.place or self.method)(row)
+        return self.order.index(place) if place in self.order else len(self.order)
 
 
 COMBINABLE = {
@@ -1092,6 +1116,17 @@ COMBINABLE = {
         lambda row: row["method"],
         (*CONTROLLERS, *MAIN_METHODS),
         lambda row: row["method"] in CONTROLLERS,  # a controller's one evaluation
+    ),
+    "scale": Combinable(
+        ("scenario", "method"),
+        "runs",
+        None,
+        rows_scale,
+        render_scale,
+        lambda row: row["method"].split(",")[0],  # a zero-shot row follows its MAPPO training
+        ("MaxPressure", *SCALE_METHODS, "MAPPO ext, zero-shot", "MAPPO c2t, zero-shot"),
+        lambda row: row["method"] == "MaxPressure",  # the controller's one evaluation
+        lambda row: row["method"].split(" from ")[0],
     ),
     "ablation": Combinable(
         ("arm",),
@@ -1670,11 +1705,11 @@ def main(argv: list[str] | None = None) -> int:
     parser.add_argument(
         "--combine-with",
         metavar="PATH",
-        help="add the seeds of a stored run of the suite (main, curves, ablation) to this run's: a "
-        "results folder (benchmarks/results holds paper_suite_<suite>.json), a suite's --out or "
-        "a results JSON; refused unless it has the same budget, every controller comes out "
-        "identical here and so does at least one of its trainings (a seed also in --seeds, or "
-        "one that --out's cache holds at this code)",
+        help="add the seeds of a stored run of the suite (main, scale, curves, ablation) to this "
+        "run's: a results folder (benchmarks/results holds paper_suite_<suite>.json), a suite's "
+        "--out or a results JSON; refused unless it has the same budget, every controller "
+        "comes out identical here and so does at least one of its trainings (a seed also in "
+        "--seeds, or one that --out's cache holds at this code)",
     )
     parser.add_argument(
         "--methods",
@@ -1687,8 +1722,8 @@ def main(argv: list[str] | None = None) -> int:
     parser.add_argument(
         "--from-cache",
         action="store_true",
-        help="train nothing: the main, curves and ablation tables hold the trainings --out's "
-        "cache has (e.g. run by other processes), each row with the seeds found; with "
+        help="train nothing: the main, scale, curves and ablation tables hold the trainings "
+        "--out's cache has (e.g. run by other processes), each row with the seeds found; with "
         "--combine-with, added to the stored rows",
     )
     args = parser.parse_args(argv)

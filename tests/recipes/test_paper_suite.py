@@ -79,7 +79,9 @@ def test_every_suite_writes_its_tables_and_figures(quick):
     assert sorted(set(_column(stress, 0))) == ["grid_3x4_24h (1800 s)", "grid_3x4_surge (1500 s)"]
     assert _column(stress, 1)[:4] == ["FixedTime", "MaxPressure", "MAPPO ext", "MAPPO c2t"]
     scale = results["scale"].tables[0]
-    assert _header(scale)[2:-1] == [
+    assert _header(scale)[:3] == ["scenario", "method", "seeds"]
+    assert _column(scale, 2) == ["-"] + ["1"] * 6  # MaxPressure's one run is seed-free
+    assert _header(scale)[3:-1] == [
         "ATT (s)",
         "AQL",
         "AWT (s)",
@@ -509,3 +511,55 @@ def test_ablation_seeds_combine(quick, tmp_path):
     data = json.loads((out / "ablation.json").read_text())
     arms = 1 + len(paper_suite.ABLATIONS)
     assert data["seeds"] == [0, 1] and data["combined_with"]["runs_checked"]["trained"] == 2 * arms
+
+
+def test_scale_rows_combine_and_from_cache_adds_a_method(quick, tmp_path):
+    """``--suite scale --methods Advanced-CoLight --from-cache`` beside a stored scale run
+    without RL baselines (in the results' older form, without per-row seeds): the stored
+    MAPPO and zero-shot rows are checked against the cache's and kept, the cached
+    Advanced-CoLight training is added in its place in the table, and nothing trains. A stored
+    zero-shot run this code does not reproduce is refused."""
+    out = tmp_path / "out"
+    shutil.copytree(quick[0], out)
+    kw = dict(budget="quick", out=out, write=False, log=lambda m: None)
+    first = paper_suite.run_suites(["scale"], seeds=(0,), rl_baselines=False, **kw)
+    data = json.loads((out / "scale.json").read_text())
+    for row in data["rows"]:
+        row.pop("seeds", None)
+    results = tmp_path / "results"
+    results.mkdir()
+    (results / "paper_suite_scale.json").write_text(json.dumps(data))
+    before = sorted((out / "cache").iterdir())
+    again = paper_suite.run_suites(
+        ["scale"],
+        seeds=(0,),
+        methods=("Advanced-CoLight",),
+        from_cache=True,
+        combine_with=results,
+        **kw,
+    )
+    assert sorted((out / "cache").iterdir()) == before  # nothing trained
+    table = again["scale"].tables[0]
+    source = paper_suite.SCENARIOS["quick"].main[0]
+    assert _column(table, 1) == [
+        "MaxPressure",
+        "Advanced-CoLight",
+        "MAPPO ext",
+        "MAPPO c2t",
+        f"MAPPO ext, zero-shot from {source}",
+        f"MAPPO c2t, zero-shot from {source}",
+    ]
+    assert _column(table, 2) == ["-"] + ["1"] * 5
+    rows = {r["method"]: r for r in again["scale"].rows}
+    for row in first["scale"].rows:  # the stored rows as they were
+        assert rows[row["method"]]["runs"] == json.loads(json.dumps(row["runs"]))
+    saved = json.loads((out / "scale.json").read_text())
+    assert saved["combined_with"]["rows_added"] == ["grid_4x4 Advanced-CoLight"]
+    # MAPPO ext and c2t and their zero-shot evaluations at seed 0; MaxPressure
+    assert saved["combined_with"]["runs_checked"] == {"seed-free": 1, "trained": 4}
+    mine = paper_suite.run_suites(["scale"], seeds=(0,), methods=("Advanced-CoLight",), **kw)
+    assert rows["Advanced-CoLight"]["runs"] == mine["scale"].rows[1]["runs"]
+    path = _tamper(results, "scale", f"MAPPO c2t, zero-shot from {source}", 0, "att", 1.5)
+    with pytest.raises(paper_suite.SuiteError, match=r"zero-shot from .* seed 0: att") as err:
+        paper_suite.run_suites(["scale"], seeds=(0,), from_cache=True, combine_with=results, **kw)
+    assert str(path) in str(err.value)
