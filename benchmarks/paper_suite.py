@@ -657,8 +657,12 @@ def rows_scale(r: Runner, seeds: tuple[int, ...]) -> list[dict]:
                 for run in runs
             ]
         for label, runs in methods.items():
-            row = {"scenario": scenario, "method": label, "runs": runs}
-            row["paper"] = PAPER_SCALE.get(label)
+            row = {
+                "scenario": scenario,
+                "method": label,
+                "runs": runs,
+                "paper": PAPER_SCALE.get(label),
+            }
             if label != "MaxPressure":
                 row["seeds"] = list(seeds)  # a run per seed (rows combined may differ in them)
             rows.append(row)
