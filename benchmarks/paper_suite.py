@@ -1634,7 +1634,8 @@ def run_suites(
                 f"; seeds {', '.join(map(str, combined['seeds']))} from commit "
                 f"{combined['commit']} ({Path(combined['file']).name}), after {n_trained} of its "
                 "trainings"
-                f"{f' and {n_free} controller runs' if n_free else ''} came out identical here"
+                f"{f' and {n_free} controller run' if n_free else ''}"
+                f"{'s' if n_free > 1 else ''} came out identical here"
             )
         timing = _table(
             ["run", "kind", "wall (s)", "from the cache"],
