@@ -1517,7 +1517,8 @@ def run_suites(
     run of each suite adds its seeds and rows to this run's (:meth:`StoredRun.combine`).
     ``methods`` (labels of :data:`MAIN_METHODS` and :data:`SCALE_METHODS`) limits the main and
     scale suites' trainings to those methods; ``from_cache`` trains nothing: the tables hold
-    the trainings the cache has (the scorers and controllers still run where not cached)."""
+    the trainings the cache has (the scorers, controllers and zero-shot evaluations
+    still run where not cached)."""
     if "all" in suites:
         suites = list(SUITES)
     bad = [s for s in suites if s not in SUITE_FUNCS]
