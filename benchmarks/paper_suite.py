@@ -566,6 +566,21 @@ def suite_main(r: Runner, seeds: tuple[int, ...]) -> SuiteResult:
     return render_main(r, rows_main(r, seeds), seeds)
 
 
+def _paper_cell(paper: tuple | list | None) -> str:
+    """The paper's figures of a row as its table shows them (``95 / 22.6 / 38.4``; none: blank)."""
+    return " / ".join(f"{x:g}" for x in paper) if paper else ""
+
+
+def _main_seed_free(row: dict) -> bool:
+    """Whether a main row is a controller's, one evaluation whatever the seeds."""
+    return row["method"] in CONTROLLERS
+
+
+def _scale_seed_free(row: dict) -> bool:
+    """Whether a scale row is MaxPressure's, one evaluation whatever the seeds."""
+    return row["method"] == "MaxPressure"
+
+
 def _trainings(
     r: Runner, scenario: str, methods: tuple[str, ...]
 ) -> dict[str, tuple[list[str], str]]:
@@ -596,7 +611,7 @@ def rows_main(r: Runner, seeds: tuple[int, ...]) -> list[dict]:
                 {"MAPPO ext": "ext", "MAPPO c2t": "c2t"}.get(label, "")
             )
             row = {"scenario": scenario, "method": label, "runs": runs, "paper": paper}
-            if label not in CONTROLLERS:
+            if not _main_seed_free(row):
                 row["seeds"] = list(seeds)  # a run per seed (rows combined may differ in them)
             rows.append(row)
     return rows
@@ -615,14 +630,13 @@ def render_main(r: Runner, rows: list[dict], seeds: tuple[int, ...]) -> SuiteRes
     for row in rows:
         values = _rows_mean(row["runs"])
         paper = row["paper"]
-        trained = row["method"] not in CONTROLLERS  # a controller's one run is seed-free
         body.append(
             [
                 row["scenario"],
                 row["method"],
-                str(len(row["runs"])) if trained else "-",
+                "-" if _main_seed_free(row) else str(len(row["runs"])),
                 *(_cell(values[k]) for k in METRICS),
-                " / ".join(f"{v:g}" for v in paper) if paper else "",
+                _paper_cell(paper),
             ]
         )
     return SuiteResult("main", [_table(header, body)], rows)
@@ -663,7 +677,7 @@ def rows_scale(r: Runner, seeds: tuple[int, ...]) -> list[dict]:
                 "runs": runs,
                 "paper": PAPER_SCALE.get(label),
             }
-            if label != "MaxPressure":
+            if not _scale_seed_free(row):
                 row["seeds"] = list(seeds)  # a run per seed (rows combined may differ in them)
             rows.append(row)
     return rows
@@ -684,10 +698,8 @@ def render_scale(r: Runner, rows: list[dict], seeds: tuple[int, ...]) -> SuiteRe
         else:
             v = _rows_mean(runs, keys)
             cells = [_cell(v[k]) for k in keys]
-        paper = row.get("paper")
-        paper_cell = " / ".join(f"{x:g}" for x in paper) if paper else ""
-        n_runs = "-" if row["method"] == "MaxPressure" else str(len(runs))  # seed-free
-        body.append([row["scenario"], label, n_runs, *cells, paper_cell])
+        n_runs = "-" if _scale_seed_free(row) else str(len(runs))
+        body.append([row["scenario"], label, n_runs, *cells, _paper_cell(row.get("paper"))])
     return SuiteResult("scale", [_table(header, body)], rows)
 
 
@@ -924,7 +936,7 @@ def suite_stress(r: Runner, seeds: tuple[int, ...]) -> SuiteResult:
                         _cell(v["oscillation"]),
                         _cell(v["ttc_p10"]),
                         _cell(mask, 3),
-                        " / ".join(f"{x:g}" for x in paper) if paper else "",
+                        _paper_cell(paper),
                     ]
                 )
                 rows.append({"setting": variant, "method": label, "runs": runs, "paper": paper})
@@ -1007,7 +1019,7 @@ def suite_captions(r: Runner, seeds: tuple[int, ...]) -> SuiteResult:
                 "n/a" if rho is None else f"{rho:.3f}",
                 _cell(v["att"]),
                 _cell(v["awt"]),
-                " / ".join(f"{x:g}" for x in paper) if paper else "",
+                _paper_cell(paper),
             ]
         )
         rows.append({"model": label, "options": options, "auc": auc, "spearman": rho, "runs": runs})
@@ -1119,7 +1131,7 @@ COMBINABLE = {
         render_main,
         lambda row: row["method"],
         (*CONTROLLERS, *MAIN_METHODS),
-        lambda row: row["method"] in CONTROLLERS,  # a controller's one evaluation
+        _main_seed_free,
     ),
     "scale": Combinable(
         ("scenario", "method"),
@@ -1129,7 +1141,7 @@ COMBINABLE = {
         render_scale,
         lambda row: row["method"].split(",")[0],  # a zero-shot row follows its MAPPO training
         ("MaxPressure", *SCALE_METHODS, "MAPPO ext, zero-shot", "MAPPO c2t, zero-shot"),
-        lambda row: row["method"] == "MaxPressure",  # the controller's one evaluation
+        _scale_seed_free,
         lambda row: row["method"].split(" from ")[0],
     ),
     "ablation": Combinable(
