@@ -16,6 +16,10 @@ This script measures the two ways it happens, from files the pipeline and the re
    the stopped vehicles per intersection, the shares with no closing pair and with TTC P10
    under ``--ttc``, and (with ``--scorer``) the mean r_phi, overall and split by whether a pair
    is closing: whether a policy holds traffic, and whether r_phi pays for it.
+4. **calibration** (``--calibrate-to``, another network's buffer): the TTC threshold under which
+   the same share of this network's closing-pair decisions falls as under ``--ttc`` on that
+   network (New York's at Jinan 1's 1.5 s: 1.215 s). A threshold fitted to each network's own
+   traffic, for ``reward.ttc_min`` and the rubric's ``ttc_threshold``.
 
 It prints the three tables, writes ``benchmarks/results/reward_diagnostics_<name>.json`` (or
 ``--results``) and, unless ``--no-write``, a dated block in ``benchmarks/RESULTS.md``.
@@ -53,6 +57,21 @@ def record_shares(records: np.ndarray, ttc: float) -> dict[str, float]:
         "no_closing_pair": float(np.isnan(t).sum() / n),
         "ttc_below": float((t < ttc).sum() / n),
     }
+
+
+def calibrated_ttc(records: np.ndarray, reference: np.ndarray, ttc: float) -> dict[str, float]:
+    """The TTC threshold ``t`` of ``records`` at the share ``s`` of ``reference``'s closing-pair
+    decisions (finite TTC P10) under ``ttc``: the share of ``records``' own closing-pair
+    decisions under ``t`` is at most ``s``, and with those at ``t`` more than ``s``."""
+    ref = np.asarray(reference["ttc_p10"], dtype=np.float64)
+    ref = ref[~np.isnan(ref)]
+    own = np.sort(np.asarray(records["ttc_p10"], dtype=np.float64))
+    own = own[~np.isnan(own)]
+    if not len(ref) or not len(own):
+        raise SystemExit("error: --calibrate-to: a buffer without one closing vehicle pair")
+    share = float((ref < ttc).mean())
+    k = min(int(np.floor(share * len(own))), len(own) - 1)
+    return {"reference_share": share, "ttc": float(own[k]), "share": float((own < own[k]).mean())}
 
 
 def label_reasons(buffer, labels, judge, prompt: str) -> dict[str, float]:
@@ -154,6 +173,19 @@ def run(args: argparse.Namespace) -> dict:
                 ],
             )
         )
+    if args.calibrate_to:
+        if buffer is None:
+            raise SystemExit("error: --calibrate-to needs --buffer (the network to calibrate)")
+        ref = ObservationBuffer.load(args.calibrate_to)
+        out["calibration"] = {"reference": str(args.calibrate_to)}
+        out["calibration"].update(calibrated_ttc(buffer.records, ref.records, args.ttc))
+        c = out["calibration"]
+        tables.append(
+            _table(
+                ["calibrated to", f"its share under {args.ttc:g} s", "TTC threshold (s)", "share"],
+                [[Path(args.calibrate_to).parent.name, c["reference_share"], c["ttc"], c["share"]]],
+            )
+        )
     if args.labels:
         if buffer is None:
             raise SystemExit("error: --labels needs --buffer (the buffer the labels index)")
@@ -230,6 +262,12 @@ def main(argv: list[str] | None = None) -> int:
         action="append",
         metavar="KEY=VALUE",
         help="the rubric's options, as `c2t label --judge-option` (default: its defaults)",
+    )
+    parser.add_argument(
+        "--calibrate-to",
+        metavar="BUFFER",
+        help="another network's buffer: the TTC threshold of --buffer with that network's share "
+        "of closing-pair decisions under --ttc",
     )
     parser.add_argument("--checkpoint", nargs="+", help="recipe checkpoint.pt files")
     parser.add_argument(

@@ -131,6 +131,22 @@ def test_reward_diagnostics_on_the_pipelines_files(pipeline_run, tmp_path):
     off = json.loads((tmp_path / "off.json").read_text())["rows"][0]["labels"]
     assert "ttc_threshold=0.01," in off["model_id"]
     assert off["gate_decided"] <= got["labels"]["gate_decided"] and off["rubric_agrees"] < 1.0
+    # calibrated to itself at 2 s, the threshold keeps the share of closing-pair decisions
+    # under it; another reference share moves it
+    records = ObservationBuffer.load(buffer).records
+    finite = np.asarray(records["ttc_p10"], dtype=np.float64)
+    finite = finite[~np.isnan(finite)]
+    share = (finite < 2.0).mean()
+    cal = reward_diagnostics.calibrated_ttc(records, records, 2.0)
+    assert cal["reference_share"] == pytest.approx(share)
+    assert (finite < cal["ttc"]).mean() <= share < (finite <= cal["ttc"]).mean()
+    assert cal["share"] == pytest.approx((finite < cal["ttc"]).mean())
+    lower = reward_diagnostics.calibrated_ttc(records, records, float(finite.min()))
+    assert lower["reference_share"] == 0.0 and lower["ttc"] == finite.min()
+    cal_path = tmp_path / "cal.json"
+    argv = ["--buffer", str(buffer), "--calibrate-to", str(buffer), "--ttc", "2"]
+    assert reward_diagnostics.main([*argv, "--results", str(cal_path), "--no-write"]) == 0
+    assert json.loads(cal_path.read_text())["rows"][0]["calibration"]["ttc"] == cal["ttc"]
 
 
 def test_bad_budget_is_a_clear_error(tmp_path):
