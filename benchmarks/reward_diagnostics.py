@@ -6,7 +6,9 @@ This script measures the two ways it happens, from files the pipeline and the re
 
 1. **records** (the scorer's collected observations, ``--buffer``): the share of decisions with
    no closing vehicle pair (TTC P10 ``none``) and with TTC P10 under ``--ttc`` (the mask's
-   threshold): how often the unsafe penalty is due under the rule-based controllers.
+   threshold): how often the unsafe penalty is due under the rule-based controllers. With
+   ``--scorer``, also the mean and 95th percentile of r_phi over them: the scores of the states
+   the scorer was fitted on, to hold a policy's mean r_phi against.
 2. **labels** (a label set over that buffer, ``--labels``): each decisive label re-judged by the
    rubric (``--judge-option`` as in ``c2t label``) to tell which rule decided it: its safety
    gate or its weighted cost. For the gate's labels, the share whose winner has no closing pair
@@ -157,22 +159,19 @@ def run(args: argparse.Namespace) -> dict:
     out: dict[str, Any] = {}
     tables: list[list[str]] = []
     buffer = ObservationBuffer.load(args.buffer) if args.buffer else None
+    scorer = Scorer.load(args.scorer) if args.scorer else None
     if buffer is not None:
         out["records"] = record_shares(buffer.records, args.ttc)
         r = out["records"]
-        tables.append(
-            _table(
-                ["records", "decisions", "no closing pair", f"TTC P10 < {args.ttc:g} s"],
-                [
-                    [
-                        Path(args.buffer).parent.name,
-                        r["decisions"],
-                        r["no_closing_pair"],
-                        r["ttc_below"],
-                    ]
-                ],
-            )
-        )
+        header = ["records", "decisions", "no closing pair", f"TTC P10 < {args.ttc:g} s"]
+        cells = [Path(args.buffer).parent.name, r["decisions"], r["no_closing_pair"]]
+        cells.append(r["ttc_below"])
+        if scorer is not None:  # the range of r_phi on the states it was fitted on
+            score = np.asarray(scorer.score(buffer.records), dtype=np.float64)
+            r["r_phi"], r["r_phi_p95"] = float(score.mean()), float(np.quantile(score, 0.95))
+            header += ["r_phi", "r_phi P95"]
+            cells += [r["r_phi"], r["r_phi_p95"]]
+        tables.append(_table(header, [cells]))
     if args.calibrate_to:
         if buffer is None:
             raise SystemExit("error: --calibrate-to needs --buffer (the network to calibrate)")
@@ -216,7 +215,6 @@ def run(args: argparse.Namespace) -> dict:
                 ],
             )
         )
-    scorer = Scorer.load(args.scorer) if args.scorer else None
     rows = []
     loaded = [
         load_policy(c, seconds=args.seconds, option="--checkpoint", with_mix=False)

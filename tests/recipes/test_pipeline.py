@@ -112,6 +112,11 @@ def test_reward_diagnostics_on_the_pipelines_files(pipeline_run, tmp_path):
     ttc = ObservationBuffer.load(buffer).records["ttc_p10"]
     assert got["records"]["no_closing_pair"] == pytest.approx(np.isnan(ttc).mean())
     assert got["records"]["ttc_below"] == pytest.approx((ttc < 1.5).mean())
+    from c2t_reward.distil.scorer import Scorer
+
+    score = np.asarray(Scorer.load(scorer).score(ObservationBuffer.load(buffer).records))
+    assert got["records"]["r_phi"] == pytest.approx(score.mean())
+    assert got["records"]["r_phi_p95"] == pytest.approx(np.quantile(score, 0.95))
     assert got["labels"]["decisive"] == results["labels"]["decisive"]
     assert got["labels"]["rubric_agrees"] == 1.0  # the rubric's own labels, same options
     assert 0.0 <= got["labels"]["gate_decided"] <= 1.0
