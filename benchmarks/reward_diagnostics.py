@@ -23,7 +23,7 @@ This script measures the two ways it happens, from files the pipeline and the re
    network (New York's at Jinan 1's 1.5 s: 1.215 s). A threshold fitted to each network's own
    traffic, for ``reward.ttc_min`` and the rubric's ``ttc_threshold``.
 
-It prints the three tables, writes ``benchmarks/results/reward_diagnostics_<name>.json`` (or
+It prints a table per item, writes ``benchmarks/results/reward_diagnostics_<name>.json`` (or
 ``--results``) and, unless ``--no-write``, a dated block in ``benchmarks/RESULTS.md``.
 
 Usage:
@@ -164,8 +164,12 @@ def run(args: argparse.Namespace) -> dict:
         out["records"] = record_shares(buffer.records, args.ttc)
         r = out["records"]
         header = ["records", "decisions", "no closing pair", f"TTC P10 < {args.ttc:g} s"]
-        cells = [Path(args.buffer).parent.name, r["decisions"], r["no_closing_pair"]]
-        cells.append(r["ttc_below"])
+        cells = [
+            Path(args.buffer).parent.name,
+            r["decisions"],
+            r["no_closing_pair"],
+            r["ttc_below"],
+        ]
         if scorer is not None:  # the range of r_phi on the states it was fitted on
             score = np.asarray(scorer.score(buffer.records), dtype=np.float64)
             r["r_phi"], r["r_phi_p95"] = float(score.mean()), float(np.quantile(score, 0.95))
