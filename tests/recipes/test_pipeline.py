@@ -152,6 +152,12 @@ def test_reward_diagnostics_on_the_pipelines_files(pipeline_run, tmp_path):
     argv = ["--buffer", str(buffer), "--calibrate-to", str(buffer), "--ttc", "2"]
     assert reward_diagnostics.main([*argv, "--results", str(cal_path), "--no-write"]) == 0
     assert json.loads(cal_path.read_text())["rows"][0]["calibration"]["ttc"] == cal["ttc"]
+    with pytest.raises(SystemExit, match="--calibrate-to needs --buffer"):
+        reward_diagnostics.main(["--checkpoint", str(ckpts[0]), "--calibrate-to", str(buffer)])
+    no_pair = records.copy()
+    no_pair["ttc_p10"] = np.nan
+    with pytest.raises(SystemExit, match="without one closing vehicle pair"):
+        reward_diagnostics.calibrated_ttc(no_pair, records, 2.0)
 
 
 def test_bad_budget_is_a_clear_error(tmp_path):
