@@ -61,19 +61,27 @@ def record_shares(records: np.ndarray, ttc: float) -> dict[str, float]:
     }
 
 
+def _closing_ttc(records: np.ndarray) -> np.ndarray:
+    """The TTC P10 of ``records``' decisions with a closing vehicle pair (the finite ones)."""
+    ttc = np.asarray(records["ttc_p10"], dtype=np.float64)
+    return ttc[~np.isnan(ttc)]
+
+
+def _scores(scorer, records: np.ndarray) -> np.ndarray:
+    """r_phi of each record, as float64."""
+    return np.asarray(scorer.score(records), dtype=np.float64)
+
+
 def calibrated_ttc(records: np.ndarray, reference: np.ndarray, ttc: float) -> dict[str, float]:
     """The TTC threshold ``t`` of ``records`` at the share ``s`` of ``reference``'s closing-pair
     decisions (finite TTC P10) under ``ttc``: the share of ``records``' own closing-pair
     decisions under ``t`` is at most ``s``, and with those at ``t`` more than ``s``."""
-    ref = np.asarray(reference["ttc_p10"], dtype=np.float64)
-    ref = ref[~np.isnan(ref)]
-    own = np.sort(np.asarray(records["ttc_p10"], dtype=np.float64))
-    own = own[~np.isnan(own)]
+    ref, own = _closing_ttc(reference), np.sort(_closing_ttc(records))
     if not len(ref) or not len(own):
         raise SystemExit("error: --calibrate-to: a buffer without one closing vehicle pair")
-    share = float((ref < ttc).mean())
-    k = min(int(np.floor(share * len(own))), len(own) - 1)
-    return {"reference_share": share, "ttc": float(own[k]), "share": float((own < own[k]).mean())}
+    ref_share = float((ref < ttc).mean())
+    t = own[min(int(np.floor(ref_share * len(own))), len(own) - 1)]
+    return {"reference_share": ref_share, "ttc": float(t), "share": float((own < t).mean())}
 
 
 def label_reasons(buffer, labels, judge, prompt: str) -> dict[str, float]:
@@ -124,7 +132,7 @@ def policy_row(name: str, records: np.ndarray, att: float, ttc: float, scorer=No
     row["stopped_per_intersection"] = float(records["queue"].sum(axis=-1).mean())
     row.update(record_shares(records, ttc))
     if scorer is not None:
-        score = np.asarray(scorer.score(records), dtype=np.float64)
+        score = _scores(scorer, records)
         none = np.isnan(records["ttc_p10"])
         row["r_phi"] = float(score.mean())
         row["r_phi_no_closing_pair"] = float(score[none].mean()) if none.any() else math.nan
@@ -171,7 +179,7 @@ def run(args: argparse.Namespace) -> dict:
             r["ttc_below"],
         ]
         if scorer is not None:  # the range of r_phi on the states it was fitted on
-            score = np.asarray(scorer.score(buffer.records), dtype=np.float64)
+            score = _scores(scorer, buffer.records)
             r["r_phi"], r["r_phi_p95"] = float(score.mean()), float(np.quantile(score, 0.95))
             header += ["r_phi", "r_phi P95"]
             cells += [r["r_phi"], r["r_phi_p95"]]

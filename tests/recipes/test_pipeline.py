@@ -109,12 +109,13 @@ def test_reward_diagnostics_on_the_pipelines_files(pipeline_run, tmp_path):
     argv += ["--checkpoint", *map(str, ckpts), "--results", str(path), "--no-write"]
     assert reward_diagnostics.main(argv) == 0
     got = json.loads(path.read_text())["rows"][0]
-    ttc = ObservationBuffer.load(buffer).records["ttc_p10"]
+    records = ObservationBuffer.load(buffer).records
+    ttc = records["ttc_p10"]
     assert got["records"]["no_closing_pair"] == pytest.approx(np.isnan(ttc).mean())
     assert got["records"]["ttc_below"] == pytest.approx((ttc < 1.5).mean())
     from c2t_reward.distil.scorer import Scorer
 
-    score = np.asarray(Scorer.load(scorer).score(ObservationBuffer.load(buffer).records))
+    score = np.asarray(Scorer.load(scorer).score(records))
     assert got["records"]["r_phi"] == pytest.approx(score.mean())
     assert got["records"]["r_phi_p95"] == pytest.approx(np.quantile(score, 0.95))
     assert got["labels"]["decisive"] == results["labels"]["decisive"]
@@ -138,7 +139,6 @@ def test_reward_diagnostics_on_the_pipelines_files(pipeline_run, tmp_path):
     assert off["gate_decided"] <= got["labels"]["gate_decided"] and off["rubric_agrees"] < 1.0
     # calibrated to itself at 2 s, the threshold keeps the share of closing-pair decisions
     # under it; another reference share moves it
-    records = ObservationBuffer.load(buffer).records
     finite = np.asarray(records["ttc_p10"], dtype=np.float64)
     finite = finite[~np.isnan(finite)]
     share = (finite < 2.0).mean()
