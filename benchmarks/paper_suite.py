@@ -67,6 +67,12 @@ row keeps its own seeds (the main and scale tables' ``seeds`` column).
 suites (the controllers always run); ``--from-cache`` trains nothing, and the main, scale, curves
 and ablation tables hold the trainings the cache has (each row with the seeds found), e.g. those
 run by separate processes through :class:`Runner`; both combine with ``--combine-with``.
+
+``--plan`` trains and writes nothing: the trainings of the main, scale, curves and ablation
+suites that the cache lacks at ``--seeds`` (less what a ``--combine-with`` run holds), each with
+its wall time estimated from the cache's like runs and a ``--no-write`` command that trains it
+alone (run several at once: they share the cache), then the ``--from-cache`` command that writes
+the tables (:func:`plan_suites`).
 """
 
 from __future__ import annotations
@@ -300,6 +306,33 @@ def _digest(*parts: Any) -> str:
 
 # ----------------------------------------------------------------------------- runner
 @dataclass
+class PlannedRun:
+    """A training a suite needs that the cache lacks (:func:`plan_suites`)."""
+
+    name: str  # as the wall-time tables show it
+    key: str  # its cache key
+    recipe: str
+    scenario: str
+    seed: int
+    overrides: list[str]
+    suites: list[str] = field(default_factory=list)  # the suites whose tables need it
+    command: str = ""  # a paper_suite command line that trains it (and what else it lacks)
+    estimate: float | None = None  # its wall time (s): the median of the cache's like runs
+    basis: int = 0  # how many cached runs ``estimate`` is the median of
+    basis_here: bool = False  # whether those ran on its scenario (else on others)
+
+    def algo(self) -> str:
+        """The overrides' ``algo`` (the recipe's default where they name none)."""
+        return _override(self.overrides, "algo") or ("mappo" if self.recipe == "mappo" else "?")
+
+
+def _override(overrides: list[str], name: str) -> str | None:
+    """The value ``overrides`` give ``name`` (``name=value``; None: not given)."""
+    found = [x.split("=", 1)[1] for x in overrides if x.split("=", 1)[0] == name]
+    return found[-1] if found else None
+
+
+@dataclass
 class RunLog:
     """One run of the suite, for the wall-time table."""
 
@@ -328,6 +361,8 @@ class Runner:
     # (how --combine-with finds which stored runs this code has also run)
     peek: bool = False
     runs: list[RunLog] = field(default_factory=list)
+    # the trainings that :attr:`peek` did not find, in the order asked for (:func:`plan_suites`)
+    missing: list[PlannedRun] = field(default_factory=list)
 
     def __post_init__(self) -> None:
         self.budget = BUDGETS[self.budget_name]
@@ -424,13 +459,20 @@ class Runner:
             *reward,
         ]
 
+    def train_key(
+        self, scenario: str, seed: int, reward: list[str], recipe: str = "mappo"
+    ) -> tuple[list[str], str]:
+        """The overrides of :meth:`train`'s run and its cache key (they, the recipe and the code
+        revision of ``c2t_env``, ``c2t_reward``, ``recipes`` and ``conf``)."""
+        overrides = self._train_overrides(scenario, seed, reward, recipe)
+        return overrides, _digest("train", recipe, overrides, self.code_all)
+
     def train(self, scenario: str, seed: int, reward: list[str], recipe: str = "mappo") -> dict:
         """A training run of ``recipes.<recipe>`` (MAPPO unless told) with the reward overrides
         (``reward=...``, ``reward.scorer=...``); its final evaluation and learning curve."""
         from recipes.config import compose_config
 
-        overrides = self._train_overrides(scenario, seed, reward, recipe)
-        key = _digest("train", recipe, overrides, self.code_all)
+        overrides, key = self.train_key(scenario, seed, reward, recipe)
 
         progress = str(self.progress).lower()
 
@@ -453,7 +495,10 @@ class Runner:
 
         shown = [_short(x) if x.startswith("reward.scorer") else x for x in reward]
         name = f"{recipe} {scenario} seed {seed} {' '.join(shown)}"
-        return self._cached("train", name, key, compute)
+        info = self._cached("train", name, key, compute)
+        if info.get("eval") is None and self.peek and key not in {m.key for m in self.missing}:
+            self.missing.append(PlannedRun(name, key, recipe, scenario, seed, overrides))
+        return info
 
     def controller(
         self, name: str, scenario: str, seconds: float | None = None, series: bool = False
@@ -965,9 +1010,8 @@ def suite_ablation(r: Runner, seeds: tuple[int, ...]) -> SuiteResult:
     return render_ablation(r, rows_ablation(r, seeds), seeds)
 
 
-def rows_ablation(r: Runner, seeds: tuple[int, ...]) -> list[dict]:
-    """The ablation's rows, ``{scenario, arm, runs, seeds}``: ``runs`` one evaluation per seed."""
-    scenario = r.scenarios.ablation
+def _ablation_arms(r: Runner, scenario: str) -> dict[str, list[str]]:
+    """The ablation's arms on ``scenario``: label -> the reward overrides (its scorer's)."""
     scorer = r.scorer(scenario)
     arms = {"MAPPO ext": ["reward=ext"]}
     arms.update(
@@ -976,6 +1020,13 @@ def rows_ablation(r: Runner, seeds: tuple[int, ...]) -> list[dict]:
             for label, over in ABLATIONS.items()
         }
     )
+    return arms
+
+
+def rows_ablation(r: Runner, seeds: tuple[int, ...]) -> list[dict]:
+    """The ablation's rows, ``{scenario, arm, runs, seeds}``: ``runs`` one evaluation per seed."""
+    scenario = r.scenarios.ablation
+    arms = _ablation_arms(r, scenario)
     return [
         {
             "scenario": scenario,
@@ -1507,30 +1558,20 @@ def update_readme(
 
 
 # ----------------------------------------------------------------------------- main
-def run_suites(
+def _checked_options(
     suites: list[str],
-    *,
-    budget: str = "quick",
-    out: str | Path = "outputs/paper_suite",
-    seeds: tuple[int, ...] | None = None,
-    write: bool | None = None,
-    progress: bool = False,
-    rl_baselines: bool = True,
-    main_scenarios: tuple[str, ...] | None = None,
-    scale_scenarios: tuple[str, ...] | None = None,
-    ablation_scenario: str | None = None,
-    combine_with: str | Path | None = None,
-    methods: tuple[str, ...] | None = None,
-    from_cache: bool = False,
-    log=print,
-) -> dict[str, SuiteResult]:
-    """Run the named suites (``all`` for every one) and write their tables; returns them.
-    With ``combine_with`` (a results folder, a suite's ``--out`` or a results JSON), the stored
-    run of each suite adds its seeds and rows to this run's (:meth:`StoredRun.combine`).
-    ``methods`` (labels of :data:`MAIN_METHODS` and :data:`SCALE_METHODS`) limits the main and
-    scale suites' trainings to those methods; ``from_cache`` trains nothing: the tables hold
-    the trainings the cache has (the scorers, controllers and zero-shot evaluations
-    still run where not cached)."""
+    budget: str,
+    main_scenarios: tuple[str, ...] | None,
+    scale_scenarios: tuple[str, ...] | None,
+    ablation_scenario: str | None,
+    methods: tuple[str, ...] | None,
+    rl_baselines: bool,
+    from_cache: bool,
+    flag: str = "--from-cache",
+) -> list[str]:
+    """:func:`run_suites`' options checked (a :class:`SuiteError` names the bad one); returns
+    the suites (``all`` expanded). ``from_cache``: only the :data:`COMBINABLE` suites, else an
+    error naming ``flag``."""
     if "all" in suites:
         suites = list(SUITES)
     bad = [s for s in suites if s not in SUITE_FUNCS]
@@ -1571,9 +1612,47 @@ def run_suites(
             raise SuiteError(f"--methods {', '.join(dqn)} are RL baselines: drop --no-rl-baselines")
     if from_cache and any(s not in COMBINABLE for s in suites):
         raise SuiteError(
-            f"--from-cache builds the {', '.join(COMBINABLE)} suites' tables from the cache; "
+            f"{flag} takes the {', '.join(COMBINABLE)} suites (their trainings looked up in the "
+            "cache); "
             f"not {', '.join(s for s in suites if s not in COMBINABLE)}"
         )
+    return suites
+
+
+def run_suites(
+    suites: list[str],
+    *,
+    budget: str = "quick",
+    out: str | Path = "outputs/paper_suite",
+    seeds: tuple[int, ...] | None = None,
+    write: bool | None = None,
+    progress: bool = False,
+    rl_baselines: bool = True,
+    main_scenarios: tuple[str, ...] | None = None,
+    scale_scenarios: tuple[str, ...] | None = None,
+    ablation_scenario: str | None = None,
+    combine_with: str | Path | None = None,
+    methods: tuple[str, ...] | None = None,
+    from_cache: bool = False,
+    log=print,
+) -> dict[str, SuiteResult]:
+    """Run the named suites (``all`` for every one) and write their tables; returns them.
+    With ``combine_with`` (a results folder, a suite's ``--out`` or a results JSON), the stored
+    run of each suite adds its seeds and rows to this run's (:meth:`StoredRun.combine`).
+    ``methods`` (labels of :data:`MAIN_METHODS` and :data:`SCALE_METHODS`) limits the main and
+    scale suites' trainings to those methods; ``from_cache`` trains nothing: the tables hold
+    the trainings the cache has (the scorers, controllers and zero-shot evaluations
+    still run where not cached)."""
+    suites = _checked_options(
+        suites,
+        budget,
+        main_scenarios,
+        scale_scenarios,
+        ablation_scenario,
+        methods,
+        rl_baselines,
+        from_cache,
+    )
     write = budget == "paper" if write is None else write
     out = Path(out).resolve()
     runner = Runner(
@@ -1682,6 +1761,274 @@ def run_suites(
     return results
 
 
+def _finished_trainings(cache: Path) -> list[dict]:
+    """The trainings ``cache`` holds: each one's recipe, overrides and wall time (s)."""
+    found = []
+    for done in sorted(cache.glob("train-*/done.json")):
+        try:
+            info = json.loads(done.read_text())
+        except (OSError, json.JSONDecodeError):  # a folder being written: not a finished run
+            continue
+        if isinstance(info, dict) and "overrides" in info and "seconds" in info:
+            found.append(
+                {
+                    "recipe": info.get("recipe", "mappo"),
+                    "overrides": list(info["overrides"]),
+                    "seconds": float(info["seconds"]),
+                }
+            )
+    return found
+
+
+def estimate_wall(run: PlannedRun, finished: list[dict]) -> tuple[float | None, int, bool]:
+    """``run``'s wall time (s) as the median of ``finished``'s like runs, how many those are,
+    and whether they are on its own scenario. Like: the same recipe, algorithm, iterations and
+    horizon, on the same scenario where there are any (else on any: a rougher guess), and of
+    those the ones of the same reward config where there are any. None where there are none."""
+    shape = ("env.horizon", "experiment.iterations", "algo")
+
+    def alike(x: dict) -> bool:
+        return x["recipe"] == run.recipe and all(
+            _override(x["overrides"], k) == _override(run.overrides, k) for k in shape
+        )
+
+    like = [x for x in finished if alike(x)]
+    here = [x for x in like if _override(x["overrides"], "env.scenario") == run.scenario]
+    pick = here or like
+    reward = _override(run.overrides, "reward")
+    pick = [x for x in pick if _override(x["overrides"], "reward") == reward] or pick
+    if not pick:
+        return None, 0, False
+    times = sorted(x["seconds"] for x in pick)
+    mid = len(times) // 2
+    median = times[mid] if len(times) % 2 else 0.5 * (times[mid - 1] + times[mid])
+    return median, len(pick), bool(here)
+
+
+def _needs(r: Runner, suites: list[str], seeds: tuple[int, ...]) -> dict[str, list[tuple]]:
+    """What each training of ``suites`` at ``seeds`` is for: cache key -> its
+    ``(suite, row name, seed)`` (the row name as :attr:`Combinable.ident` gives it), in the
+    order the suites ask."""
+    found: dict[str, list[tuple]] = {}
+
+    def need(key: str, suite: str, name: tuple, seed: int) -> None:
+        found.setdefault(key, []).append((suite, name, seed))
+
+    for suite in suites:
+        if suite in ("main", "scale"):
+            places = r.scenarios.main if suite == "main" else r.scenarios.scale
+            methods = MAIN_METHODS if suite == "main" else SCALE_METHODS
+            for scenario in places:
+                for label, (overrides, recipe) in _trainings(r, scenario, methods).items():
+                    for seed in seeds:
+                        need(
+                            r.train_key(scenario, seed, overrides, recipe)[1],
+                            suite,
+                            (scenario, label),
+                            seed,
+                        )
+        if suite == "scale":  # the zero-shot rows: the main suite's first scenario's MAPPO
+            source = r.scenarios.main[0]
+            for reward, (overrides, _) in _trainings(r, source, ("MAPPO ext", "MAPPO c2t")).items():
+                for scenario in r.scenarios.scale:
+                    for seed in seeds:
+                        need(
+                            r.train_key(source, seed, overrides)[1],
+                            suite,
+                            (scenario, f"{reward}, zero-shot from {source}"),
+                            seed,
+                        )
+        if suite == "curves":
+            for scenario in r.scenarios.main:
+                scorer = r.scorer(scenario)
+                for reward, overrides in (("ext", ["reward=ext"]), ("c2t", _c2t(scorer))):
+                    for seed in seeds:
+                        need(
+                            r.train_key(scenario, seed, overrides)[1],
+                            suite,
+                            (scenario, reward),
+                            seed,
+                        )
+        if suite == "ablation":
+            scenario = r.scenarios.ablation
+            for arm, overrides in _ablation_arms(r, scenario).items():
+                for seed in seeds:
+                    need(r.train_key(scenario, seed, overrides)[1], suite, (arm,), seed)
+    return found
+
+
+def plan_suites(
+    suites: list[str],
+    *,
+    budget: str = "quick",
+    out: str | Path = "outputs/paper_suite",
+    seeds: tuple[int, ...] | None = None,
+    rl_baselines: bool = True,
+    main_scenarios: tuple[str, ...] | None = None,
+    scale_scenarios: tuple[str, ...] | None = None,
+    ablation_scenario: str | None = None,
+    methods: tuple[str, ...] | None = None,
+    combine_with: str | Path | None = None,
+) -> list[PlannedRun]:
+    """The trainings that :func:`run_suites` with these options would run, because ``out``'s
+    cache lacks them; trains nothing (a scorer or controller run the cache lacks is computed:
+    a training's key names its scorer). With ``combine_with`` (as :func:`run_suites` takes it),
+    a training whose rows and seed the stored run holds is not needed (the stored run is checked
+    against this code when the tables are written, not here). Each comes with the suites that
+    need it, a ``paper_suite.py`` command line that trains it in a process of its own
+    (``--no-write``; the main and scale suites' by method, scenario and seed, the others' by
+    suite and seed, with what else of that seed the cache lacks) and its wall time estimated
+    from the cache's finished runs alike (:func:`estimate_wall`). ``all``: the
+    :data:`COMBINABLE` suites."""
+    if "all" in suites:
+        suites = [s for s in SUITES if s in COMBINABLE]
+    suites = _checked_options(
+        suites,
+        budget,
+        main_scenarios,
+        scale_scenarios,
+        ablation_scenario,
+        methods,
+        rl_baselines,
+        True,
+        flag="--plan",
+    )
+    runner = Runner(
+        Path(out).resolve(),
+        budget,
+        log=lambda msg: None,
+        rl_baselines=rl_baselines,
+        main_scenarios=main_scenarios,
+        scale_scenarios=scale_scenarios,
+        ablation_scenario=ablation_scenario,
+        methods=tuple(methods) if methods is not None else None,
+        peek=True,
+    )
+    seeds = tuple(seeds) if seeds else runner.budget.seeds
+    held: set[tuple] = set()  # (suite, row name, seed) that the stored runs hold
+    if combine_with is not None:
+        where = Path(combine_with)
+        if not where.exists():
+            raise SuiteError(f"--combine-with: {where} does not exist")
+        for name in suites:
+            stored, how = StoredRun.find(where, runner.key(name), runner, name), COMBINABLE[name]
+            for row in stored.data["rows"]:
+                if not how.seed_free(row):
+                    held.update((name, how.name(row), seed) for seed in stored.row_seeds(row))
+    planned: dict[str, PlannedRun] = {}
+    for name in suites:
+        runner.missing = []
+        COMBINABLE[name].rows(runner, seeds)
+        for run in runner.missing:
+            planned.setdefault(run.key, run).suites.append(name)
+    needs = _needs(runner, suites, seeds)
+    finished = _finished_trainings(runner.cache)
+    base = f"python benchmarks/paper_suite.py --budget {budget} --out {out}"
+    kept = []
+    for run in planned.values():
+        wanted = [n for n in needs.get(run.key, []) if n not in held]
+        if needs.get(run.key) and not wanted:
+            continue  # every row and seed it is for is in the stored run
+        run.suites = list(dict.fromkeys(n[0] for n in wanted)) or run.suites
+        run.estimate, run.basis, run.basis_here = estimate_wall(run, finished)
+        suite, row, seed = wanted[0] if wanted else (run.suites[0], None, run.seed)
+        if row is not None and suite in ("main", "scale", "curves"):  # one method's training
+            if suite == "curves":  # the main suite's MAPPO run
+                suite, place, label = "main", row[0], f"MAPPO {row[1]}"
+            elif "zero-shot from" in row[1]:  # the main suite's first scenario's MAPPO run
+                suite, place, label = "main", runner.scenarios.main[0], row[1].split(",")[0]
+            else:
+                place, label = row
+            run.command = (
+                f"{base} --suite {suite} --{suite}-scenarios {place} --seeds {seed} "
+                f"--methods '{label}' --no-write"
+            )
+        else:  # the ablation's: that seed's arms the cache lacks
+            where = f" --ablation-scenario {ablation_scenario}" if ablation_scenario else ""
+            run.command = f"{base} --suite {suite}{where} --seeds {seed} --no-write"
+        kept.append(run)
+    return kept
+
+
+def render_plan(plan: list[PlannedRun], assemble: str) -> str:
+    """:func:`plan_suites`' trainings as a table with their estimated wall times, the total, and
+    the commands: each distinct one trains its part alone (several can run at once: they share
+    the cache), then ``assemble`` writes the tables from the cache."""
+    if not plan:
+        return "Nothing to train: the cache holds every training of these suites and seeds.\n"
+    rows = [
+        [
+            ", ".join(run.suites),
+            run.name,
+            "?" if run.estimate is None else f"{run.estimate / 60:.0f}",
+            f"{run.basis}{'' if run.basis_here or not run.basis else ' (other scenarios)'}",
+        ]
+        for run in plan
+    ]
+    table = _table(["suites", "training", "estimated wall (min)", "like runs cached"], rows)
+    known = [run.estimate for run in plan if run.estimate is not None]
+    unknown = len(plan) - len(known)
+    total = (
+        f"{len(plan)} training{'s' if len(plan) != 1 else ''} missing; about "
+        f"{sum(known) / 3600:.1f} h of wall time one after another"
+        + (f", plus {unknown} with no like run cached to estimate from" if unknown else "")
+        + ". Each estimate is the median wall time of the cache's finished runs of the same "
+        "recipe, algorithm, iterations and horizon (and reward, where any), on its scenario "
+        "where any ran there, as they ran on this machine; a resumed run counts its last part."
+    )
+    commands = list(dict.fromkeys(run.command for run in plan))
+    return "\n".join(
+        [
+            *table,
+            "",
+            total,
+            "",
+            "Train them one command each (several at once share the cache):",
+            *(f"  {c}" for c in commands),
+            "",
+            "then write the tables, training nothing:",
+            f"  {assemble}",
+            "",
+        ]
+    )
+
+
+def _print_plan(args: argparse.Namespace, parser: argparse.ArgumentParser) -> int:
+    """``--plan``: :func:`plan_suites` printed by :func:`render_plan`."""
+    import shlex
+
+    suites = [s for s in SUITES if s in COMBINABLE] if "all" in args.suite else list(args.suite)
+    options = dict(
+        budget=args.budget,
+        out=args.out,
+        seeds=tuple(args.seeds) if args.seeds else None,
+        rl_baselines=not args.no_rl_baselines,
+        main_scenarios=tuple(args.main_scenarios) if args.main_scenarios else None,
+        scale_scenarios=tuple(args.scale_scenarios) if args.scale_scenarios else None,
+        ablation_scenario=args.ablation_scenario,
+        methods=tuple(args.methods) if args.methods else None,
+        combine_with=args.combine_with,
+    )
+    try:
+        plan = plan_suites(suites, **options)
+    except SuiteError as exc:
+        parser.error(str(exc))
+    seeds = options["seeds"] or BUDGETS[args.budget].seeds
+    line = ["python", "benchmarks/paper_suite.py", "--suite", *suites, "--budget", args.budget]
+    line += ["--out", args.out, "--seeds", *map(str, seeds)]
+    for flag, value in (
+        ("--main-scenarios", args.main_scenarios),
+        ("--scale-scenarios", args.scale_scenarios),
+        ("--ablation-scenario", [args.ablation_scenario] if args.ablation_scenario else None),
+        ("--methods", args.methods),
+    ):
+        line += [flag, *value] if value else []
+    line += ["--no-rl-baselines"] if args.no_rl_baselines else []
+    line += ["--combine-with", args.combine_with] if args.combine_with else []
+    print(render_plan(plan, shlex.join([*line, "--from-cache"])), end="")
+    return 0
+
+
 def main(argv: list[str] | None = None) -> int:
     """The command line (see the module docstring)."""
     sys.path.insert(0, str(ROOT))
@@ -1744,7 +2091,20 @@ def main(argv: list[str] | None = None) -> int:
         "--out's cache has (e.g. run by other processes), each row with the seeds found; with "
         "--combine-with, added to the stored rows",
     )
+    parser.add_argument(
+        "--plan",
+        action="store_true",
+        help="train nothing and write nothing: list the trainings of the main, scale, curves and "
+        "ablation suites (those of --suite; all: the four) that --out's cache lacks at --seeds, "
+        "each with its estimated wall time (the median of the cache's like runs) and a command "
+        "that trains it in a process of its own, then the --from-cache command that writes the "
+        "tables",
+    )
     args = parser.parse_args(argv)
+    if args.plan:
+        if args.from_cache:
+            parser.error("--plan lists what is left to train and trains nothing: drop --from-cache")
+        return _print_plan(args, parser)
     try:
         run_suites(
             args.suite,

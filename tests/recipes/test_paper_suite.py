@@ -563,3 +563,94 @@ def test_scale_rows_combine_and_from_cache_adds_a_method(quick, tmp_path):
     with pytest.raises(paper_suite.SuiteError, match=r"zero-shot from .* seed 0: att") as err:
         paper_suite.run_suites(["scale"], seeds=(0,), from_cache=True, combine_with=results, **kw)
     assert str(path) in str(err.value)
+
+
+# ----------------------------------------------------------------------------- --plan
+@pytest.fixture(scope="module")
+def planned(tmp_path_factory):
+    """A quick run of the main, curves and ablation suites at seed 0 in its own ``--out`` (a
+    copied cache would not do: a C2T training's key names its scorer's path)."""
+    out = tmp_path_factory.mktemp("plan") / "out"
+    paper_suite.run_suites(
+        ["main", "curves", "ablation"],
+        budget="quick",
+        out=out,
+        seeds=(0,),
+        write=False,
+        log=lambda m: None,
+    )
+    return out
+
+
+def test_plan_lists_the_trainings_the_cache_lacks_and_a_command_trains_one(planned):
+    import shlex
+
+    out = planned
+    trainings = lambda: sorted(p.name for p in (out / "cache").glob("train-*"))  # noqa: E731
+    before = trainings()
+    # seed 0 of these suites ran: nothing left
+    assert (
+        paper_suite.plan_suites(["main", "curves", "ablation"], budget="quick", out=out, seeds=(0,))
+        == []
+    )
+    # all: the four suites of per-seed trainings; the scale suite's trainings on its own network
+    # are the ones left (its zero-shot rows' source runs are the main suite's)
+    every = paper_suite.plan_suites(["all"], budget="quick", out=out, seeds=(0,))
+    assert {suite for run in every for suite in run.suites} == {"scale"}
+    assert len(every) == len(paper_suite.SCALE_METHODS)
+    assert all(run.scenario == "grid_4x4" and "--suite scale" in run.command for run in every)
+    plan = paper_suite.plan_suites(
+        ["main", "curves", "ablation"], budget="quick", out=out, seeds=(0, 5)
+    )
+    assert trainings() == before  # nothing trained
+    assert plan and all(run.seed == 5 for run in plan)
+    assert len({run.key for run in plan}) == len(plan)  # a run several suites need, once
+    main_methods = len(paper_suite.MAIN_METHODS)
+    # the ablation's arms but its MAPPO ext and full C2T, which are the main suite's
+    assert len(plan) == main_methods + len(paper_suite.ABLATIONS) - 1
+    ext = next(run for run in plan if run.name.startswith("mappo grid_3x4 seed 5 reward=ext"))
+    assert ext.suites == ["main", "curves", "ablation"]
+    # seed 0's run of the same recipe, algorithm and scenario is the estimate
+    assert ext.estimate is not None and ext.basis >= 1 and ext.basis_here
+    assert "--main-scenarios grid_3x4 --seeds 5 --methods 'MAPPO ext' --no-write" in ext.command
+    arm = next(run for run in plan if run.suites == ["ablation"])
+    assert arm.command.endswith("--suite ablation --seeds 5 --no-write")
+
+    text = paper_suite.render_plan(plan, "python benchmarks/paper_suite.py ... --from-cache")
+    assert f"{len(plan)} trainings missing; about" in text and text.count(ext.command) == 1
+    assert text.rstrip().endswith("--from-cache")
+
+    # the listed command trains that run, and the plan then lacks it
+    argv = shlex.split(ext.command)[2:]
+    assert argv[argv.index("--out") + 1] == str(out)
+    assert paper_suite.main(argv) == 0
+    assert len(trainings()) == len(before) + 1
+    again = paper_suite.plan_suites(
+        ["main", "curves", "ablation"], budget="quick", out=out, seeds=(0, 5)
+    )
+    assert {run.key for run in again} == {run.key for run in plan} - {ext.key}
+
+
+def test_plan_leaves_out_what_a_stored_run_holds(stored, planned):
+    _, store, _ = stored  # main and curves at seeds 0 and 1 (no RL baselines)
+    out = planned  # seed 0 (and 5 of MAPPO ext)
+    kw = dict(budget="quick", out=out, seeds=(0, 1), rl_baselines=False)
+    alone = paper_suite.plan_suites(["main", "curves"], **kw)
+    assert sorted(run.name.split(" reward=")[0] for run in alone) == ["mappo grid_3x4 seed 1"] * 2
+    assert all(run.suites == ["main", "curves"] for run in alone)
+    assert paper_suite.plan_suites(["main", "curves"], combine_with=store, **kw) == []
+    # a seed the stored run lacks is still needed
+    more = paper_suite.plan_suites(["main"], combine_with=store, **{**kw, "seeds": (0, 1, 2)})
+    assert sorted(run.seed for run in more) == [2, 2]
+
+
+def test_plan_options_are_checked(tmp_path, capsys):
+    with pytest.raises(paper_suite.SuiteError, match="--plan takes the main"):
+        paper_suite.plan_suites(["stress"], budget="quick", out=tmp_path)
+    with pytest.raises(SystemExit):
+        paper_suite.main(["--suite", "main", "--plan", "--from-cache", "--out", str(tmp_path)])
+    assert "drop --from-cache" in capsys.readouterr().err
+    with pytest.raises(paper_suite.SuiteError, match=r"--combine-with: .* does not exist"):
+        paper_suite.plan_suites(
+            ["main"], budget="quick", out=tmp_path, combine_with=tmp_path / "nowhere"
+        )
