@@ -78,6 +78,7 @@ the tables (:func:`plan_suites`).
 from __future__ import annotations
 
 import argparse
+import functools
 import hashlib
 import importlib.util
 import json
@@ -1780,11 +1781,23 @@ def _finished_trainings(cache: Path) -> list[dict]:
     return found
 
 
-def estimate_wall(run: PlannedRun, finished: list[dict]) -> tuple[float | None, int, bool]:
+@functools.cache
+def _signals(scenario: str) -> int:
+    """The number of signalised intersections (agents) of ``scenario``."""
+    from c2t_env.scenarios.registry import get_scenario
+
+    return max(1, len(get_scenario(scenario).network.signalized))
+
+
+def estimate_wall(
+    run: PlannedRun, finished: list[dict], signals: Callable[[str], int] = _signals
+) -> tuple[float | None, int, bool]:
     """``run``'s wall time (s) as the median of ``finished``'s like runs, how many those are,
     and whether they are on its own scenario. Like: the same recipe, algorithm, iterations and
-    horizon, on the same scenario where there are any (else on any: a rougher guess), and of
-    those the ones of the same reward config where there are any. None where there are none."""
+    horizon, and of those the ones of the same reward config where there are any. On its own
+    scenario where any ran there; else on the scenario nearest in signals (``signals``), each
+    one's time scaled by the ratio of the signals (a rougher guess: a training's cost grows with
+    its agents, less than in proportion). None where there are none."""
     shape = ("env.horizon", "experiment.iterations", "algo")
 
     def alike(x: dict) -> bool:
@@ -1792,14 +1805,23 @@ def estimate_wall(run: PlannedRun, finished: list[dict]) -> tuple[float | None, 
             _override(x["overrides"], k) == _override(run.overrides, k) for k in shape
         )
 
+    def where(x: dict) -> str:
+        return _override(x["overrides"], "env.scenario") or ""
+
     like = [x for x in finished if alike(x)]
-    here = [x for x in like if _override(x["overrides"], "env.scenario") == run.scenario]
+    here = [x for x in like if where(x) == run.scenario]
     pick = here or like
     reward = _override(run.overrides, "reward")
     pick = [x for x in pick if _override(x["overrides"], "reward") == reward] or pick
     if not pick:
         return None, 0, False
-    times = sorted(x["seconds"] for x in pick)
+    if here:
+        times = sorted(x["seconds"] for x in pick)
+    else:  # the runs on the network nearest in size, scaled
+        ours = signals(run.scenario)
+        gap = {w: abs(math.log(signals(w) / ours)) for w in {where(x) for x in pick}}
+        pick = [x for x in pick if gap[where(x)] == min(gap.values())]
+        times = sorted(x["seconds"] * ours / signals(where(x)) for x in pick)
     mid = len(times) // 2
     median = times[mid] if len(times) % 2 else 0.5 * (times[mid - 1] + times[mid])
     return median, len(pick), bool(here)
@@ -1961,7 +1983,8 @@ def render_plan(plan: list[PlannedRun], assemble: str) -> str:
             ", ".join(run.suites),
             run.name,
             "?" if run.estimate is None else f"{run.estimate / 60:.0f}",
-            f"{run.basis}{'' if run.basis_here or not run.basis else ' (other scenarios)'}",
+            f"{run.basis}"
+            + ("" if run.basis_here or not run.basis else " (another network, scaled by signals)"),
         ]
         for run in plan
     ]
@@ -1974,7 +1997,8 @@ def render_plan(plan: list[PlannedRun], assemble: str) -> str:
         + (f", plus {unknown} with no like run cached to estimate from" if unknown else "")
         + ". Each estimate is the median wall time of the cache's finished runs of the same "
         "recipe, algorithm, iterations and horizon (and reward, where any), on its scenario "
-        "where any ran there, as they ran on this machine; a resumed run counts its last part."
+        "where any ran there, else on the network nearest in size, scaled by the ratio of "
+        "signals (rougher), as they ran on this machine; a resumed run counts its last part."
     )
     commands = list(dict.fromkeys(run.command for run in plan))
     return "\n".join(

@@ -654,3 +654,39 @@ def test_plan_options_are_checked(tmp_path, capsys):
         paper_suite.plan_suites(
             ["main"], budget="quick", out=tmp_path, combine_with=tmp_path / "nowhere"
         )
+
+
+def test_plan_estimates_from_like_runs_on_the_scenario_else_the_nearest_network_scaled():
+    def done(scenario, seconds, algo="colight", reward="ext", iterations=100):
+        over = [
+            f"env.scenario={scenario}",
+            "env.horizon=3600.0",
+            f"experiment.iterations={iterations}",
+        ]
+        return {
+            "recipe": "dqn",
+            "overrides": [*over, f"algo={algo}", f"reward={reward}"],
+            "seconds": seconds,
+        }
+
+    def planned(scenario, reward="ext"):
+        over = [f"env.scenario={scenario}", "env.horizon=3600.0", "experiment.iterations=100"]
+        return paper_suite.PlannedRun(
+            "x", "k", "dqn", scenario, 0, [*over, "algo=colight", f"reward={reward}"]
+        )
+
+    signals = {"a": 12, "b": 16, "big": 48, "huge": 192}.__getitem__
+    finished = [
+        done("a", 100.0),
+        done("a", 300.0),
+        done("a", 200.0, reward="c2t"),
+        done("a", 999.0, algo="mplight"),
+        done("a", 999.0, iterations=5),
+        done("big", 400.0),
+    ]
+    est = lambda run: paper_suite.estimate_wall(run, finished, signals)  # noqa: E731
+    assert est(planned("a")) == (200.0, 2, True)  # the same reward's runs: 100 and 300 s
+    assert est(planned("a", reward="c2t")) == (200.0, 1, True)
+    assert est(planned("b")) == (pytest.approx(200.0 * 16 / 12), 2, False)  # a is nearest
+    assert est(planned("huge")) == (pytest.approx(400.0 * 4), 1, False)  # big is nearest
+    assert paper_suite.estimate_wall(planned("a"), [], signals) == (None, 0, False)
