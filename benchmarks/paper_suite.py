@@ -685,7 +685,9 @@ def render_main(r: Runner, rows: list[dict], seeds: tuple[int, ...]) -> SuiteRes
                 _paper_cell(paper),
             ]
         )
-    return SuiteResult("main", [_table(header, body)], rows)
+    figure = r.out / f"{r.key('main')}.png"
+    plot_main(rows, figure, f"Table main_jh: mean and std over seeds (budget {r.budget_name})")
+    return SuiteResult("main", [_table(header, body)], rows, [figure])
 
 
 def suite_scale(r: Runner, seeds: tuple[int, ...]) -> SuiteResult:
@@ -1453,6 +1455,87 @@ def plot_bars(rows: list[dict], keys: tuple[str, ...], path: Path, title: str) -
             pad = (hi - lo) * 0.5 or abs(hi) * 0.05 or 1.0
             ax.set_ylim(max(0.0, lo - pad), hi + pad)
     fig.suptitle(title)
+    fig.tight_layout()
+    fig.savefig(path, dpi=110)
+    plt.close(fig)
+
+
+#: The main figure's colour of each kind of method.
+FAMILY_COLOURS = {"controller": "0.45", "rl": "tab:blue", "c2t": "tab:red", "mappo": "tab:green"}
+
+
+def _family(method: str) -> str:
+    if method in C2T_METHODS:
+        return "c2t"
+    if method in CONTROLLERS:
+        return "controller"
+    return "mappo" if method.startswith("MAPPO") else "rl"
+
+
+def plot_main(rows: list[dict], path: Path, title: str) -> None:
+    """The main table as dots: a column per scenario, ATT and TTC P10 as its two panels, a dot
+    per method at its mean with the std over seeds as its error bar (C2T's rows red),
+    MaxPressure's value as a dashed line, and FixedTime's as a number at the panel's edge where
+    it lies outside the others' range."""
+    import matplotlib
+
+    matplotlib.use("Agg")
+    import matplotlib.pyplot as plt
+
+    scenarios = list(dict.fromkeys(row["scenario"] for row in rows))
+    methods = list(dict.fromkeys(row["method"] for row in rows))
+    by = {(row["scenario"], row["method"]): row for row in rows}
+    panels = (("att", "ATT (s)"), ("ttc_p10", "TTC P10 (s)"))
+    fig, axes = plt.subplots(
+        len(panels),
+        max(1, len(scenarios)),
+        figsize=(2.9 * max(1, len(scenarios)) + 1.6, 0.26 * len(methods) * 2 + 2.2),
+        squeeze=False,
+        sharey=True,
+    )
+    for col, scenario in enumerate(scenarios):
+        for line, (key, label) in enumerate(panels):
+            ax = axes[line][col]
+            dots = {}
+            for y, method in enumerate(methods):
+                row = by.get((scenario, method))
+                if row is not None:
+                    mean, std = mean_std([run.get(key) for run in row["runs"]])
+                    if not math.isnan(mean):
+                        dots[method] = (y, mean, std)
+            # the axis spans the methods but FixedTime, whose value is shown at the edge when
+            # it lies outside: it is far from the others and would squeeze them together
+            inside = [m - s for k, (_, m, s) in dots.items() if k != "FixedTime"]
+            inside += [m + s for k, (_, m, s) in dots.items() if k != "FixedTime"]
+            lo, hi = (min(inside), max(inside)) if inside else (0.0, 1.0)
+            pad = 0.08 * (hi - lo) or 0.05 * abs(hi) or 1.0
+            lo, hi = lo - pad, hi + pad
+            for method, (y, mean, std) in dots.items():
+                colour = FAMILY_COLOURS[_family(method)]
+                if lo <= mean <= hi:
+                    ax.errorbar(mean, y, xerr=std or None, fmt="o", ms=4, color=colour, capsize=2)
+                else:
+                    edge = hi if mean > hi else lo
+                    ax.plot(edge, y, marker=">" if mean > hi else "<", ms=5, color=colour)
+                    ax.annotate(
+                        f"{mean:.3g}",
+                        (edge, y),
+                        textcoords="offset points",
+                        xytext=(-6 if mean > hi else 6, 5),
+                        fontsize=6,
+                        ha="right" if mean > hi else "left",
+                    )
+                if method == "MaxPressure":
+                    ax.axvline(mean, color="0.6", ls="--", lw=0.8)
+            ax.set_xlim(lo, hi)
+            ax.set_yticks(range(len(methods)), methods, fontsize=7)
+            ax.grid(axis="x", alpha=0.3)
+            ax.tick_params(axis="x", labelsize=7)
+            ax.set_xlabel(label, fontsize=8)
+            if line == 0:
+                ax.set_title(scenario, fontsize=9)
+    axes[0][0].invert_yaxis()  # the table's order, top down (the panels share it)
+    fig.suptitle(title, fontsize=10)
     fig.tight_layout()
     fig.savefig(path, dpi=110)
     plt.close(fig)

@@ -44,6 +44,7 @@ def test_every_suite_writes_its_tables_and_figures(quick):
         for fig in results[name].figures:
             assert fig.exists() and fig.stat().st_size > 5000
 
+    assert [f.name for f in results["main"].figures] == ["main.png"]  # the table as dots
     main = results["main"].tables[0]
     assert _header(main)[:4] == ["scenario", "method", "seeds", "ATT (s)"]
     assert "stops/veh" in _header(main) and "speed var" in _header(main)
