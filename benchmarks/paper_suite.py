@@ -72,12 +72,16 @@ run by separate processes through :class:`Runner`; both combine with ``--combine
 suites that the cache lacks at ``--seeds`` (less what a ``--combine-with`` run holds), each with
 its wall time estimated from the cache's like runs and a ``--no-write`` command that trains it
 alone (run several at once: they share the cache), then the ``--from-cache`` command that writes
-the tables (:func:`plan_suites`).
+the tables (:func:`plan_suites`). ``--jobs N`` trains that list N at a time, a process each
+(longest first; logs in ``--out``/logs), then writes those suites' tables from the cache and
+runs the other suites named here: ``--suite all --budget paper --jobs 8`` is the whole suite on
+eight cores (:func:`execute_plan`).
 """
 
 from __future__ import annotations
 
 import argparse
+import contextlib
 import functools
 import hashlib
 import importlib.util
@@ -316,6 +320,7 @@ class PlannedRun:
     scenario: str
     seed: int
     overrides: list[str]
+    reward: list[str] = field(default_factory=list)  # :meth:`Runner.train`'s reward argument
     suites: list[str] = field(default_factory=list)  # the suites whose tables need it
     command: str = ""  # a paper_suite command line that trains it (and what else it lacks)
     estimate: float | None = None  # its wall time (s): the median of the cache's like runs
@@ -498,7 +503,9 @@ class Runner:
         name = f"{recipe} {scenario} seed {seed} {' '.join(shown)}"
         info = self._cached("train", name, key, compute)
         if info.get("eval") is None and self.peek and key not in {m.key for m in self.missing}:
-            self.missing.append(PlannedRun(name, key, recipe, scenario, seed, overrides))
+            self.missing.append(
+                PlannedRun(name, key, recipe, scenario, seed, overrides, list(reward))
+            )
         return info
 
     def controller(
@@ -2100,12 +2107,93 @@ def render_plan(plan: list[PlannedRun], assemble: str) -> str:
     )
 
 
-def _print_plan(args: argparse.Namespace, parser: argparse.ArgumentParser) -> int:
-    """``--plan``: :func:`plan_suites` printed by :func:`render_plan`."""
-    import shlex
+def run_planned(spec: dict) -> dict:
+    """Train one :class:`PlannedRun` (``spec``: its fields with ``budget`` and ``out``) into
+    ``out``'s cache, as :meth:`Runner.train` does; refused unless this code gives it the key it
+    was planned under (the code changed since). What ``--jobs``' worker processes run."""
+    runner = Runner(Path(spec["out"]), spec["budget"], log=print)
+    _, key = runner.train_key(spec["scenario"], spec["seed"], spec["reward"], spec["recipe"])
+    if key != spec["key"]:
+        raise SuiteError(
+            f"{spec['name']}: its key here is {key}, planned as {spec['key']}: the code or the "
+            "budget changed since it was planned; plan again"
+        )
+    return runner.train(spec["scenario"], spec["seed"], spec["reward"], recipe=spec["recipe"])
 
-    suites = [s for s in SUITES if s in COMBINABLE] if "all" in args.suite else list(args.suite)
-    options = dict(
+
+def execute_plan(
+    plan: list[PlannedRun], jobs: int, *, budget: str, out: str | Path, log=print
+) -> None:
+    """Train ``plan``'s runs in ``jobs`` processes at once (the longest estimates first), each
+    in a process of its own writing ``--out``/logs/<key>.log; a progress bar counts them.
+    Raises :class:`SuiteError` naming the runs that failed and their logs (the finished ones
+    stay cached); on Ctrl-C the running ones are stopped (they resume from their last
+    checkpoint on a rerun) and KeyboardInterrupt is raised again."""
+    import os
+    import signal
+    import subprocess
+
+    from tqdm import tqdm
+
+    if jobs < 1:
+        raise SuiteError(f"--jobs must be at least 1, got {jobs}")
+    out = Path(out).resolve()
+    logs = out / "logs"
+    logs.mkdir(parents=True, exist_ok=True)
+    todo = sorted(plan, key=lambda run: -(run.estimate or math.inf))  # unknown ones first
+    running: dict[str, tuple[subprocess.Popen, PlannedRun, Any]] = {}
+    failed: list[tuple[PlannedRun, Path]] = []
+    env = dict(os.environ, PYTHONUNBUFFERED="1")
+
+    def start(run: PlannedRun) -> None:
+        spec = {**asdict(run), "budget": budget, "out": str(out)}
+        path = logs / f"{run.key}.log"
+        handle = path.open("w")
+        command = [sys.executable, str(Path(__file__).resolve()), "--run-planned", json.dumps(spec)]
+        proc = subprocess.Popen(
+            command, stdout=handle, stderr=subprocess.STDOUT, env=env, start_new_session=True
+        )
+        running[run.key] = (proc, run, handle)
+
+    bar = tqdm(total=len(todo), desc=f"trainings ({jobs} at once)", unit="run")
+    try:
+        while todo or running:
+            while todo and len(running) < jobs:
+                start(todo.pop(0))
+            time.sleep(0.2)
+            for key, (proc, run, handle) in list(running.items()):
+                if proc.poll() is None:
+                    continue
+                handle.close()
+                del running[key]
+                if proc.returncode != 0:
+                    failed.append((run, logs / f"{key}.log"))
+                    bar.write(f"failed: {run.name} (exit {proc.returncode}; {logs / key}.log)")
+                bar.update(1)
+                bar.set_postfix_str(run.name[:60])
+    except KeyboardInterrupt:
+        for proc, _, handle in running.values():
+            with contextlib.suppress(ProcessLookupError):
+                os.killpg(proc.pid, signal.SIGTERM)
+            proc.wait()
+            handle.close()
+        bar.close()
+        log(
+            f"interrupted: {len(running)} running training(s) stopped (a rerun resumes them from "
+            "their last checkpoint); the finished ones are cached"
+        )
+        raise
+    bar.close()
+    if failed:
+        raise SuiteError(
+            f"{len(failed)} of {len(plan)} trainings failed (the others are cached; fix and "
+            "rerun): " + "; ".join(f"{run.name} (log: {path})" for run, path in failed)
+        )
+
+
+def _plan_options(args: argparse.Namespace) -> dict:
+    """The command line's options that :func:`plan_suites` takes."""
+    return dict(
         budget=args.budget,
         out=args.out,
         seeds=tuple(args.seeds) if args.seeds else None,
@@ -2116,6 +2204,54 @@ def _print_plan(args: argparse.Namespace, parser: argparse.ArgumentParser) -> in
         methods=tuple(args.methods) if args.methods else None,
         combine_with=args.combine_with,
     )
+
+
+def _run_planned_cli(spec: str) -> int:
+    """``--run-planned SPEC``: one of ``--jobs``' workers (:func:`run_planned`)."""
+    try:
+        info = run_planned(json.loads(spec))
+    except SuiteError as exc:
+        print(f"error: {exc}", file=sys.stderr)
+        return 2
+    print(f"done: eval ATT {info['eval'].get('att')}")
+    return 0
+
+
+def _run_with_jobs(args: argparse.Namespace, common: dict) -> int:
+    """``--jobs N``: :func:`plan_suites`, :func:`execute_plan`, then the tables: the
+    :data:`COMBINABLE` suites from the cache, the others run here."""
+    suites = _checked_options(  # every option checked before anything trains
+        list(args.suite),
+        args.budget,
+        common["main_scenarios"],
+        common["scale_scenarios"],
+        args.ablation_scenario,
+        common["methods"],
+        common["rl_baselines"],
+        False,
+    )
+    planned = [s for s in suites if s in COMBINABLE]
+    if planned:
+        plan = plan_suites(planned, **_plan_options(args))
+        known = sum(run.estimate or 0.0 for run in plan)
+        print(
+            f"{len(plan)} training(s) to run, {args.jobs} at a time (about {known / 3600:.1f} h "
+            "of wall time one after another, as estimated from the cache's like runs)"
+        )
+        execute_plan(plan, args.jobs, budget=args.budget, out=args.out)
+        run_suites(planned, from_cache=True, **common)
+    others = [s for s in suites if s not in COMBINABLE]
+    if others:
+        run_suites(others, **{**common, "combine_with": None})
+    return 0
+
+
+def _print_plan(args: argparse.Namespace, parser: argparse.ArgumentParser) -> int:
+    """``--plan``: :func:`plan_suites` printed by :func:`render_plan`."""
+    import shlex
+
+    suites = [s for s in SUITES if s in COMBINABLE] if "all" in args.suite else list(args.suite)
+    options = _plan_options(args)
     try:
         plan = plan_suites(suites, **options)
     except SuiteError as exc:
@@ -2207,27 +2343,46 @@ def main(argv: list[str] | None = None) -> int:
         "that trains it in a process of its own, then the --from-cache command that writes the "
         "tables",
     )
+    parser.add_argument(
+        "--jobs",
+        type=int,
+        metavar="N",
+        help="train what --plan lists N at a time, each in a process of its own (logs: "
+        "--out/logs/<key>.log; longest first), then write the main, scale, curves and ablation "
+        "tables from the cache as --from-cache does (with --combine-with's stored seeds) and run "
+        "the other suites of --suite here; N: about the cores / 1 (a training uses one core)",
+    )
+    parser.add_argument("--run-planned", metavar="SPEC", help=argparse.SUPPRESS)  # --jobs' workers
     args = parser.parse_args(argv)
-    if args.plan:
+    if args.run_planned:
+        return _run_planned_cli(args.run_planned)
+    if args.plan or args.jobs is not None:
         if args.from_cache:
-            parser.error("--plan lists what is left to train and trains nothing: drop --from-cache")
+            parser.error(
+                f"{'--plan' if args.plan else '--jobs'} plans what is left to train: drop "
+                "--from-cache"
+            )
+        if args.plan and args.jobs is not None:
+            parser.error("--plan trains nothing and --jobs trains: pick one")
+    if args.plan:
         return _print_plan(args, parser)
+    common = dict(
+        budget=args.budget,
+        out=args.out,
+        seeds=tuple(args.seeds) if args.seeds else None,
+        write=True if args.write else (False if args.no_write else None),
+        progress=args.progress,
+        rl_baselines=not args.no_rl_baselines,
+        main_scenarios=tuple(args.main_scenarios) if args.main_scenarios else None,
+        scale_scenarios=tuple(args.scale_scenarios) if args.scale_scenarios else None,
+        ablation_scenario=args.ablation_scenario,
+        combine_with=args.combine_with,
+        methods=tuple(args.methods) if args.methods else None,
+    )
     try:
-        run_suites(
-            args.suite,
-            budget=args.budget,
-            out=args.out,
-            seeds=tuple(args.seeds) if args.seeds else None,
-            write=True if args.write else (False if args.no_write else None),
-            progress=args.progress,
-            rl_baselines=not args.no_rl_baselines,
-            main_scenarios=tuple(args.main_scenarios) if args.main_scenarios else None,
-            scale_scenarios=tuple(args.scale_scenarios) if args.scale_scenarios else None,
-            ablation_scenario=args.ablation_scenario,
-            combine_with=args.combine_with,
-            methods=tuple(args.methods) if args.methods else None,
-            from_cache=args.from_cache,
-        )
+        if args.jobs is not None:
+            return _run_with_jobs(args, common)
+        run_suites(args.suite, from_cache=args.from_cache, **common)
     except SuiteError as exc:
         parser.error(str(exc))
     return 0

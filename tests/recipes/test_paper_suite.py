@@ -691,3 +691,37 @@ def test_plan_estimates_from_like_runs_on_the_scenario_else_the_nearest_network_
     assert est(planned("b")) == (pytest.approx(200.0 * 16 / 12), 2, False)  # a is nearest
     assert est(planned("huge")) == (pytest.approx(400.0 * 4), 1, False)  # big is nearest
     assert paper_suite.estimate_wall(planned("a"), [], signals) == (None, 0, False)
+
+
+# ----------------------------------------------------------------------------- --jobs
+def test_jobs_train_the_plan_in_processes_and_give_the_serial_runs_tables(stored, tmp_path):
+    _, _, first = stored  # main + curves at seeds 0 and 1 (no RL baselines), in one process
+    out = tmp_path / "out"
+    argv = ["--suite", "main", "curves", "--budget", "quick", "--out", str(out), "--seeds", "0"]
+    argv += ["1", "--no-rl-baselines", "--no-write", "--jobs", "2"]
+    assert paper_suite.main(argv) == 0
+    logs = sorted((out / "logs").glob("*.log"))
+    assert len(logs) == 4  # MAPPO ext and c2t at seeds 0 and 1, a process each
+    assert all("done: eval ATT" in path.read_text() for path in logs)
+    for key in ("main", "curves"):
+        text = (out / f"{key}.md").read_text()
+        assert all(line in text for line in first[key].tables[0])  # bit-identical figures
+    # all trained: a rerun plans nothing and trains nothing
+    kw = dict(budget="quick", out=out, seeds=(0, 1), rl_baselines=False)
+    assert paper_suite.plan_suites(["main", "curves"], **kw) == []
+
+
+def test_a_failed_job_is_named_with_its_log_and_the_others_stay_cached(planned):
+    out = planned
+    kw = dict(budget="quick", out=out, seeds=(6,), rl_baselines=False)
+    plan = paper_suite.plan_suites(["main"], **kw)
+    assert len(plan) == 2
+    plan[0].key = "0" * 16  # not the key this code gives it
+    with pytest.raises(paper_suite.SuiteError, match="1 of 2 trainings failed") as err:
+        paper_suite.execute_plan(plan, 2, budget="quick", out=out, log=lambda m: None)
+    assert plan[0].name in str(err.value) and "0000000000000000.log" in str(err.value)
+    assert "planned as 0000000000000000" in (out / "logs" / f"{'0' * 16}.log").read_text()
+    left = paper_suite.plan_suites(["main"], **kw)
+    assert [run.name for run in left] == [plan[0].name]  # the other one trained
+    with pytest.raises(paper_suite.SuiteError, match="--jobs must be at least 1"):
+        paper_suite.execute_plan(left, 0, budget="quick", out=out)
