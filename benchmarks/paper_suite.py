@@ -2147,13 +2147,17 @@ def execute_plan(
 
     def start(run: PlannedRun) -> None:
         spec = {**asdict(run), "budget": budget, "out": str(out)}
-        path = logs / f"{run.key}.log"
-        handle = path.open("w")
         command = [sys.executable, str(Path(__file__).resolve()), "--run-planned", json.dumps(spec)]
-        proc = subprocess.Popen(
-            command, stdout=handle, stderr=subprocess.STDOUT, env=env, start_new_session=True
-        )
-        running[run.key] = (proc, run, handle)
+        # Ctrl-C waits until the process is known, so that it is stopped with the others
+        signal.pthread_sigmask(signal.SIG_BLOCK, {signal.SIGINT})
+        try:
+            handle = (logs / f"{run.key}.log").open("w")
+            proc = subprocess.Popen(
+                command, stdout=handle, stderr=subprocess.STDOUT, env=env, start_new_session=True
+            )
+            running[run.key] = (proc, run, handle)
+        finally:
+            signal.pthread_sigmask(signal.SIG_UNBLOCK, {signal.SIGINT})
 
     bar = tqdm(total=len(todo), desc=f"trainings ({jobs} at once)", unit="run")
     try:
@@ -2381,7 +2385,10 @@ def main(argv: list[str] | None = None) -> int:
     )
     try:
         if args.jobs is not None:
-            return _run_with_jobs(args, common)
+            try:
+                return _run_with_jobs(args, common)
+            except KeyboardInterrupt:  # execute_plan said what it stopped
+                return 130
         run_suites(args.suite, from_cache=args.from_cache, **common)
     except SuiteError as exc:
         parser.error(str(exc))

@@ -725,3 +725,25 @@ def test_a_failed_job_is_named_with_its_log_and_the_others_stay_cached(planned):
     assert [run.name for run in left] == [plan[0].name]  # the other one trained
     with pytest.raises(paper_suite.SuiteError, match="--jobs must be at least 1"):
         paper_suite.execute_plan(left, 0, budget="quick", out=out)
+
+
+def test_ctrl_c_stops_the_running_jobs(tmp_path):
+    import signal
+    import subprocess
+    import time
+
+    out = tmp_path / "out"
+    argv = [sys.executable, str(BENCH / "paper_suite.py"), "--suite", "main", "--budget", "quick"]
+    argv += ["--out", str(out), "--seeds", "3", "--no-rl-baselines", "--no-write", "--jobs", "2"]
+    proc = subprocess.Popen(argv, stdout=subprocess.PIPE, stderr=subprocess.STDOUT, text=True)
+    deadline = time.monotonic() + 300
+    while len(list((out / "logs").glob("*.log"))) < 2:  # both workers started
+        assert proc.poll() is None and time.monotonic() < deadline, proc.stdout.read()
+        time.sleep(0.1)
+    keys = [path.stem for path in (out / "logs").glob("*.log")]
+    proc.send_signal(signal.SIGINT)
+    text = proc.communicate(timeout=120)[0]
+    assert proc.returncode == 130 and "interrupted: 2 running training(s) stopped" in text
+    for key in keys:  # no worker left behind
+        found = subprocess.run(["pgrep", "-f", key], capture_output=True, text=True).stdout
+        assert not found.strip(), key
