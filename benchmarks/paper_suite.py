@@ -327,10 +327,6 @@ class PlannedRun:
     basis: int = 0  # how many cached runs ``estimate`` is the median of
     basis_here: bool = False  # whether those ran on its scenario (else on others)
 
-    def algo(self) -> str:
-        """The overrides' ``algo`` (the recipe's default where they name none)."""
-        return _override(self.overrides, "algo") or ("mappo" if self.recipe == "mappo" else "?")
-
 
 def _override(overrides: list[str], name: str) -> str | None:
     """The value ``overrides`` give ``name`` (``name=value``; None: not given)."""
@@ -2354,7 +2350,8 @@ def main(argv: list[str] | None = None) -> int:
         help="train what --plan lists N at a time, each in a process of its own (logs: "
         "--out/logs/<key>.log; longest first), then write the main, scale, curves and ablation "
         "tables from the cache as --from-cache does (with --combine-with's stored seeds) and run "
-        "the other suites of --suite here; N: about the cores / 1 (a training uses one core)",
+        "the other suites of --suite here; N: the cores to use (a training runs one torch thread, "
+        "experiment.threads=1)",
     )
     parser.add_argument("--run-planned", metavar="SPEC", help=argparse.SUPPRESS)  # --jobs' workers
     args = parser.parse_args(argv)
