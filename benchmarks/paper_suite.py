@@ -1706,6 +1706,49 @@ def _checked_options(
     return suites
 
 
+def _suite_runner(
+    suites: list[str],
+    budget: str,
+    out: str | Path,
+    *,
+    progress: bool = False,
+    log=print,
+    rl_baselines: bool = True,
+    main_scenarios: tuple[str, ...] | None = None,
+    scale_scenarios: tuple[str, ...] | None = None,
+    ablation_scenario: str | None = None,
+    methods: tuple[str, ...] | None = None,
+    from_cache: bool = False,
+    flag: str = "--from-cache",
+) -> tuple[list[str], Runner]:
+    """The options checked (:func:`_checked_options`) and the :class:`Runner` they make
+    (``from_cache``: one that trains nothing, :attr:`Runner.peek`); returns the suites too."""
+    suites = _checked_options(
+        suites,
+        budget,
+        main_scenarios,
+        scale_scenarios,
+        ablation_scenario,
+        methods,
+        rl_baselines,
+        from_cache,
+        flag,
+    )
+    runner = Runner(
+        Path(out).resolve(),
+        budget,
+        progress=progress,
+        log=log,
+        rl_baselines=rl_baselines,
+        main_scenarios=main_scenarios,
+        scale_scenarios=scale_scenarios,
+        ablation_scenario=ablation_scenario,
+        methods=tuple(methods) if methods is not None else None,
+        peek=from_cache,
+    )
+    return suites, runner
+
+
 def run_suites(
     suites: list[str],
     *,
@@ -1730,30 +1773,21 @@ def run_suites(
     scale suites' trainings to those methods; ``from_cache`` trains nothing: the tables hold
     the trainings the cache has (the scorers, controllers and zero-shot evaluations
     still run where not cached)."""
-    suites = _checked_options(
+    suites, runner = _suite_runner(
         suites,
         budget,
-        main_scenarios,
-        scale_scenarios,
-        ablation_scenario,
-        methods,
-        rl_baselines,
-        from_cache,
-    )
-    write = budget == "paper" if write is None else write
-    out = Path(out).resolve()
-    runner = Runner(
         out,
-        budget,
         progress=progress,
         log=log,
         rl_baselines=rl_baselines,
         main_scenarios=main_scenarios,
         scale_scenarios=scale_scenarios,
         ablation_scenario=ablation_scenario,
-        methods=tuple(methods) if methods is not None else None,
-        peek=from_cache,
+        methods=methods,
+        from_cache=from_cache,
     )
+    write = budget == "paper" if write is None else write
+    out = runner.out
     seeds = tuple(seeds) if seeds else runner.budget.seeds
     stored, reproduced = {}, {}
     if combine_with is not None:  # every stored run is found and checked before anything trains
@@ -1990,27 +2024,18 @@ def plan_suites(
     :data:`COMBINABLE` suites."""
     if "all" in suites:
         suites = [s for s in SUITES if s in COMBINABLE]
-    suites = _checked_options(
+    suites, runner = _suite_runner(
         suites,
         budget,
-        main_scenarios,
-        scale_scenarios,
-        ablation_scenario,
-        methods,
-        rl_baselines,
-        True,
-        flag="--plan",
-    )
-    runner = Runner(
-        Path(out).resolve(),
-        budget,
+        out,
         log=lambda msg: None,
         rl_baselines=rl_baselines,
         main_scenarios=main_scenarios,
         scale_scenarios=scale_scenarios,
         ablation_scenario=ablation_scenario,
-        methods=tuple(methods) if methods is not None else None,
-        peek=True,
+        methods=methods,
+        from_cache=True,
+        flag="--plan",
     )
     seeds = tuple(seeds) if seeds else runner.budget.seeds
     held: set[tuple] = set()  # (suite, row name, seed) that the stored runs hold
@@ -2191,19 +2216,13 @@ def execute_plan(
         )
 
 
-def _plan_options(args: argparse.Namespace) -> dict:
-    """The command line's options that :func:`plan_suites` takes."""
-    return dict(
-        budget=args.budget,
-        out=args.out,
-        seeds=tuple(args.seeds) if args.seeds else None,
-        rl_baselines=not args.no_rl_baselines,
-        main_scenarios=tuple(args.main_scenarios) if args.main_scenarios else None,
-        scale_scenarios=tuple(args.scale_scenarios) if args.scale_scenarios else None,
-        ablation_scenario=args.ablation_scenario,
-        methods=tuple(args.methods) if args.methods else None,
-        combine_with=args.combine_with,
-    )
+#: :func:`run_suites`' options that :func:`plan_suites` does not take.
+_RUN_ONLY = ("write", "progress")
+
+
+def _plan_options(common: dict) -> dict:
+    """The command line's :func:`run_suites` options that :func:`plan_suites` takes."""
+    return {k: v for k, v in common.items() if k not in _RUN_ONLY}
 
 
 def _run_planned_cli(spec: str) -> int:
@@ -2232,7 +2251,7 @@ def _run_with_jobs(args: argparse.Namespace, common: dict) -> int:
     )
     planned = [s for s in suites if s in COMBINABLE]
     if planned:
-        plan = plan_suites(planned, **_plan_options(args))
+        plan = plan_suites(planned, **_plan_options(common))
         known = sum(run.estimate or 0.0 for run in plan)
         print(
             f"{len(plan)} training(s) to run, {args.jobs} at a time (about {known / 3600:.1f} h "
@@ -2246,12 +2265,12 @@ def _run_with_jobs(args: argparse.Namespace, common: dict) -> int:
     return 0
 
 
-def _print_plan(args: argparse.Namespace, parser: argparse.ArgumentParser) -> int:
+def _print_plan(args: argparse.Namespace, parser: argparse.ArgumentParser, common: dict) -> int:
     """``--plan``: :func:`plan_suites` printed by :func:`render_plan`."""
     import shlex
 
     suites = [s for s in SUITES if s in COMBINABLE] if "all" in args.suite else list(args.suite)
-    options = _plan_options(args)
+    options = _plan_options(common)
     try:
         plan = plan_suites(suites, **options)
     except SuiteError as exc:
@@ -2365,8 +2384,8 @@ def main(argv: list[str] | None = None) -> int:
             )
         if args.plan and args.jobs is not None:
             parser.error("--plan trains nothing and --jobs trains: pick one")
-    if args.plan:
-        return _print_plan(args, parser)
+        if args.jobs is not None and args.jobs < 1:
+            parser.error(f"--jobs must be at least 1, got {args.jobs}")
     common = dict(
         budget=args.budget,
         out=args.out,
@@ -2380,6 +2399,8 @@ def main(argv: list[str] | None = None) -> int:
         combine_with=args.combine_with,
         methods=tuple(args.methods) if args.methods else None,
     )
+    if args.plan:
+        return _print_plan(args, parser, common)
     try:
         if args.jobs is not None:
             try:
