@@ -321,11 +321,18 @@ class PlannedRun:
     seed: int
     overrides: list[str]
     reward: list[str] = field(default_factory=list)  # :meth:`Runner.train`'s reward argument
-    suites: list[str] = field(default_factory=list)  # the suites whose tables need it
+    # the table rows it is for: row names (:attr:`Combinable.ident`) as the suite's rows asked,
+    # then (suite, row name) once :func:`plan_suites` knows the suite
+    rows: list[tuple] = field(default_factory=list)
     command: str = ""  # a paper_suite command line that trains it (and what else it lacks)
     estimate: float | None = None  # its wall time (s): the median of the cache's like runs
     basis: int = 0  # how many cached runs ``estimate`` is the median of
     basis_here: bool = False  # whether those ran on its scenario (else on others)
+
+    @property
+    def suites(self) -> list[str]:
+        """The suites whose tables need it."""
+        return list(dict.fromkeys(suite for suite, _ in self.rows))
 
 
 def _override(overrides: list[str], name: str) -> str | None:
@@ -469,9 +476,17 @@ class Runner:
         overrides = self._train_overrides(scenario, seed, reward, recipe)
         return overrides, _digest("train", recipe, overrides, self.code_all)
 
-    def train(self, scenario: str, seed: int, reward: list[str], recipe: str = "mappo") -> dict:
+    def train(
+        self,
+        scenario: str,
+        seed: int,
+        reward: list[str],
+        recipe: str = "mappo",
+        rows: tuple[tuple, ...] = (),
+    ) -> dict:
         """A training run of ``recipes.<recipe>`` (MAPPO unless told) with the reward overrides
-        (``reward=...``, ``reward.scorer=...``); its final evaluation and learning curve."""
+        (``reward=...``, ``reward.scorer=...``); its final evaluation and learning curve.
+        ``rows``: the names of the table rows it is for (what :func:`plan_suites` reports)."""
         from recipes.config import compose_config
 
         overrides, key = self.train_key(scenario, seed, reward, recipe)
@@ -498,10 +513,12 @@ class Runner:
         shown = [_short(x) if x.startswith("reward.scorer") else x for x in reward]
         name = f"{recipe} {scenario} seed {seed} {' '.join(shown)}"
         info = self._cached("train", name, key, compute)
-        if info.get("eval") is None and self.peek and key not in {m.key for m in self.missing}:
-            self.missing.append(
-                PlannedRun(name, key, recipe, scenario, seed, overrides, list(reward))
-            )
+        if info.get("eval") is None and self.peek:
+            known = next((m for m in self.missing if m.key == key), None)
+            if known is None:
+                known = PlannedRun(name, key, recipe, scenario, seed, overrides, list(reward))
+                self.missing.append(known)
+            known.rows.extend(rows)
         return info
 
     def controller(
@@ -654,7 +671,10 @@ def rows_main(r: Runner, seeds: tuple[int, ...]) -> list[dict]:
         for label, name in CONTROLLERS.items():
             methods[label] = [r.controller(name, scenario)]
         for label, (overrides, recipe) in _trainings(r, scenario, MAIN_METHODS).items():
-            methods[label] = [r.train(scenario, s, overrides, recipe=recipe)["eval"] for s in seeds]
+            methods[label] = [
+                r.train(scenario, s, overrides, recipe=recipe, rows=((scenario, label),))["eval"]
+                for s in seeds
+            ]
         for label, runs in methods.items():
             paper = PAPER_MAIN.get(scenario, {}).get(
                 {"MAPPO ext": "ext", "MAPPO c2t": "c2t"}.get(label, "")
@@ -705,17 +725,24 @@ def rows_scale(r: Runner, seeds: tuple[int, ...]) -> list[dict]:
     observations do not fit the network)."""
     source = r.scenarios.main[0]
     zero = {}  # the source's policies, for the zero-shot rows (with their MAPPO rows)
+
+    def zero_rows(reward: str) -> tuple[tuple, ...]:
+        return tuple((sc, f"MAPPO {reward}, zero-shot from {source}") for sc in r.scenarios.scale)
+
     if r.wants("MAPPO ext"):
-        zero["ext"] = [r.train(source, s, ["reward=ext"]) for s in seeds]
+        zero["ext"] = [r.train(source, s, ["reward=ext"], rows=zero_rows("ext")) for s in seeds]
     if r.wants("MAPPO c2t"):
         src_scorer = r.scorer(source)
-        zero["c2t"] = [r.train(source, s, _c2t(src_scorer)) for s in seeds]
+        zero["c2t"] = [r.train(source, s, _c2t(src_scorer), rows=zero_rows("c2t")) for s in seeds]
     rows = []
     for scenario in r.scenarios.scale:
         methods: dict[str, list[dict]] = {"MaxPressure": [r.controller("maxpressure", scenario)]}
         # the paper's New York rows: Advanced-CoLight, and C2T on top
         for label, (overrides, recipe) in _trainings(r, scenario, SCALE_METHODS).items():
-            methods[label] = [r.train(scenario, s, overrides, recipe=recipe)["eval"] for s in seeds]
+            methods[label] = [
+                r.train(scenario, s, overrides, recipe=recipe, rows=((scenario, label),))["eval"]
+                for s in seeds
+            ]
         for reward, runs in zero.items():
             methods[f"MAPPO {reward}, zero-shot from {source}"] = [
                 None if run["eval"] is None else r.policy_eval(run, scenario)  # None: not cached
@@ -1037,7 +1064,7 @@ def rows_ablation(r: Runner, seeds: tuple[int, ...]) -> list[dict]:
         {
             "scenario": scenario,
             "arm": label,
-            "runs": [r.train(scenario, s, reward)["eval"] for s in seeds],
+            "runs": [r.train(scenario, s, reward, rows=((label,),))["eval"] for s in seeds],
             "seeds": list(seeds),
         }
         for label, reward in arms.items()
@@ -1101,8 +1128,10 @@ def rows_curves(r: Runner, seeds: tuple[int, ...]) -> list[dict]:
     for scenario in r.scenarios.main:
         scorer = r.scorer(scenario)
         curves = {
-            "ext": [r.train(scenario, s, ["reward=ext"])["history"] for s in seeds],
-            "c2t": [r.train(scenario, s, _c2t(scorer))["history"] for s in seeds],
+            reward: [
+                r.train(scenario, s, over, rows=((scenario, reward),))["history"] for s in seeds
+            ]
+            for reward, over in (("ext", ["reward=ext"]), ("c2t", _c2t(scorer)))
         }
         for reward, histories in curves.items():
             points = [
@@ -1947,58 +1976,6 @@ def estimate_wall(
     return median, len(pick), bool(here)
 
 
-def _needs(r: Runner, suites: list[str], seeds: tuple[int, ...]) -> dict[str, list[tuple]]:
-    """What each training of ``suites`` at ``seeds`` is for: cache key -> its
-    ``(suite, row name, seed)`` (the row name as :attr:`Combinable.ident` gives it), in the
-    order the suites ask."""
-    found: dict[str, list[tuple]] = {}
-
-    def need(key: str, suite: str, name: tuple, seed: int) -> None:
-        found.setdefault(key, []).append((suite, name, seed))
-
-    for suite in suites:
-        if suite in ("main", "scale"):
-            places = r.scenarios.main if suite == "main" else r.scenarios.scale
-            methods = MAIN_METHODS if suite == "main" else SCALE_METHODS
-            for scenario in places:
-                for label, (overrides, recipe) in _trainings(r, scenario, methods).items():
-                    for seed in seeds:
-                        need(
-                            r.train_key(scenario, seed, overrides, recipe)[1],
-                            suite,
-                            (scenario, label),
-                            seed,
-                        )
-        if suite == "scale":  # the zero-shot rows: the main suite's first scenario's MAPPO
-            source = r.scenarios.main[0]
-            for reward, (overrides, _) in _trainings(r, source, ("MAPPO ext", "MAPPO c2t")).items():
-                for scenario in r.scenarios.scale:
-                    for seed in seeds:
-                        need(
-                            r.train_key(source, seed, overrides)[1],
-                            suite,
-                            (scenario, f"{reward}, zero-shot from {source}"),
-                            seed,
-                        )
-        if suite == "curves":
-            for scenario in r.scenarios.main:
-                scorer = r.scorer(scenario)
-                for reward, overrides in (("ext", ["reward=ext"]), ("c2t", _c2t(scorer))):
-                    for seed in seeds:
-                        need(
-                            r.train_key(scenario, seed, overrides)[1],
-                            suite,
-                            (scenario, reward),
-                            seed,
-                        )
-        if suite == "ablation":
-            scenario = r.scenarios.ablation
-            for arm, overrides in _ablation_arms(r, scenario).items():
-                for seed in seeds:
-                    need(r.train_key(scenario, seed, overrides)[1], suite, (arm,), seed)
-    return found
-
-
 def plan_suites(
     suites: list[str],
     *,
@@ -2049,23 +2026,22 @@ def plan_suites(
                 if not how.seed_free(row):
                     held.update((name, how.name(row), seed) for seed in stored.row_seeds(row))
     planned: dict[str, PlannedRun] = {}
-    for name in suites:
+    for name in suites:  # each suite's rows ask for their trainings, naming the rows
         runner.missing = []
         COMBINABLE[name].rows(runner, seeds)
         for run in runner.missing:
-            planned.setdefault(run.key, run).suites.append(name)
-    needs = _needs(runner, suites, seeds)
+            first = planned.setdefault(run.key, replace(run, rows=[]))
+            first.rows.extend((name, row) for row in run.rows)
     finished = _finished_trainings(runner.cache)
     base = f"python benchmarks/paper_suite.py --budget {budget} --out {out}"
     kept = []
     for run in planned.values():
-        wanted = [n for n in needs.get(run.key, []) if n not in held]
-        if needs.get(run.key) and not wanted:
-            continue  # every row and seed it is for is in the stored run
-        run.suites = list(dict.fromkeys(n[0] for n in wanted)) or run.suites
+        run.rows = [(suite, row) for suite, row in run.rows if (suite, row, run.seed) not in held]
+        if not run.rows:
+            continue  # every row it is for holds this seed in the stored run
         run.estimate, run.basis, run.basis_here = estimate_wall(run, finished)
-        suite, row, seed = wanted[0] if wanted else (run.suites[0], None, run.seed)
-        if row is not None and suite in ("main", "scale", "curves"):  # one method's training
+        (suite, row), seed = run.rows[0], run.seed
+        if suite in ("main", "scale", "curves"):  # one method's training
             if suite == "curves":  # the main suite's MAPPO run
                 suite, place, label = "main", row[0], f"MAPPO {row[1]}"
             elif "zero-shot from" in row[1]:  # the main suite's first scenario's MAPPO run
