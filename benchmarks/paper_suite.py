@@ -2375,16 +2375,18 @@ def main(argv: list[str] | None = None) -> int:
         combine_with=args.combine_with,
         methods=tuple(args.methods) if args.methods else None,
     )
-    if args.plan:
-        return _print_plan(args, parser, common)
+    from c2t_env.errors import DatasetNotFoundError
+
     try:
+        if args.plan:
+            return _print_plan(args, parser, common)
         if args.jobs is not None:
             try:
                 return _run_with_jobs(args, common)
             except KeyboardInterrupt:  # execute_plan said what it stopped
                 return 130
         run_suites(args.suite, from_cache=args.from_cache, **common)
-    except SuiteError as exc:
+    except (SuiteError, DatasetNotFoundError) as exc:  # a missing dataset says where to get it
         parser.error(str(exc))
     return 0
 

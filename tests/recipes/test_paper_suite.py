@@ -657,6 +657,18 @@ def test_plan_options_are_checked(tmp_path, capsys):
         )
 
 
+def test_a_missing_dataset_is_named_without_a_traceback(tmp_path, monkeypatch, capsys):
+    monkeypatch.delenv("C2T_DATA_DIR", raising=False)
+    argv = ["--suite", "main", "--budget", "quick", "--main-scenarios", "jinan_2"]
+    for mode in (["--plan"], ["--from-cache", "--no-write"]):
+        with pytest.raises(SystemExit) as stop:
+            paper_suite.main([*argv, *mode, "--out", str(tmp_path)])
+        assert stop.value.code == 2
+        err = capsys.readouterr().err
+        assert "error: dataset 'jinan_2'" in err and "C2T_DATA_DIR" in err
+        assert "Traceback" not in err
+
+
 def test_plan_estimates_from_like_runs_on_the_scenario_else_the_nearest_network_scaled():
     def done(scenario, seconds, algo="colight", reward="ext", iterations=100):
         over = [
