@@ -1277,6 +1277,27 @@ def drop_missing(how: Combinable, rows: list[dict], seeds: tuple[int, ...]) -> l
     return out
 
 
+SCENARIO_OPTIONS = {"main": "--main-scenarios", "scale": "--scale-scenarios"}
+SCENARIO_OPTIONS |= {"curves": "--main-scenarios", "ablation": "--ablation-scenario"}
+
+
+def _other_scenarios_hint(folder: Path, suite: str) -> str:
+    """What ``--combine-with`` could have meant when ``folder`` holds suite ``suite``'s runs on
+    other scenarios only (``paper_suite_scale-newyork_16x3.json``): the option that picks each."""
+    option = SCENARIO_OPTIONS.get(suite)
+    found = sorted(
+        {p.stem.removeprefix("paper_suite_") for p in folder.glob(f"paper_suite_{suite}-*.json")}
+        | {p.stem for p in folder.glob(f"{suite}-*.json")}
+    )
+    if option is None or not found:
+        return ""
+    picks = [f"{name} ({option} {name.split('-', 1)[1].replace('+', ' ')})" for name in found]
+    return (
+        f"; it holds suite {suite}'s runs on other scenarios than this run's: "
+        f"{', '.join(picks)}; pass that option to combine with one"
+    )
+
+
 @dataclass
 class StoredRun:
     """A suite's earlier run (its results JSON), whose seeds are added to this run's."""
@@ -1298,7 +1319,10 @@ class StoredRun:
         folder = where if where.is_dir() else where.parent
         path = next((folder / n for n in names if (folder / n).is_file()), None)
         if path is None:
-            raise SuiteError(f"--combine-with: no {' or '.join(names)} in {folder}")
+            raise SuiteError(
+                f"--combine-with: no {' or '.join(names)} in {folder}"
+                + _other_scenarios_hint(folder, suite)
+            )
         try:
             data = json.loads(path.read_text())
         except json.JSONDecodeError as exc:

@@ -657,6 +657,20 @@ def test_plan_options_are_checked(tmp_path, capsys):
         )
 
 
+def test_a_stored_run_on_other_scenarios_names_the_option_that_picks_it(tmp_path):
+    for name in ("paper_suite_scale-newyork_16x3.json", "paper_suite_scale-a+b.json"):
+        (tmp_path / name).write_text("{}")
+    with pytest.raises(paper_suite.SuiteError) as err:
+        paper_suite.plan_suites(["scale"], budget="quick", out=tmp_path, combine_with=tmp_path)
+    message = str(err.value)
+    assert f"no paper_suite_scale.json or scale.json in {tmp_path}" in message
+    assert "scale-a+b (--scale-scenarios a b)" in message
+    assert "scale-newyork_16x3 (--scale-scenarios newyork_16x3)" in message
+    with pytest.raises(paper_suite.SuiteError) as err:  # nothing of this suite there: no hint
+        paper_suite.plan_suites(["main"], budget="quick", out=tmp_path, combine_with=tmp_path)
+    assert str(err.value).endswith(f"no paper_suite_main.json or main.json in {tmp_path}")
+
+
 def test_a_missing_dataset_is_named_without_a_traceback(tmp_path, monkeypatch, capsys):
     monkeypatch.delenv("C2T_DATA_DIR", raising=False)
     argv = ["--suite", "main", "--budget", "quick", "--main-scenarios", "jinan_2"]
