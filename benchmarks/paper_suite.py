@@ -87,6 +87,7 @@ import hashlib
 import importlib.util
 import json
 import math
+import re
 import sys
 import time
 from collections.abc import Callable
@@ -2162,7 +2163,7 @@ def execute_plan(
     logs = out / "logs"
     logs.mkdir(parents=True, exist_ok=True)
     todo = sorted(plan, key=lambda run: -(run.estimate or math.inf))  # unknown ones first
-    running: dict[str, tuple[subprocess.Popen, PlannedRun, Any]] = {}
+    running: dict[str, tuple[subprocess.Popen, PlannedRun, Any, float]] = {}
     failed: list[tuple[PlannedRun, Path]] = []
     env = dict(os.environ, PYTHONUNBUFFERED="1")
 
@@ -2176,7 +2177,7 @@ def execute_plan(
             proc = subprocess.Popen(
                 command, stdout=handle, stderr=subprocess.STDOUT, env=env, start_new_session=True
             )
-            running[run.key] = (proc, run, handle)
+            running[run.key] = (proc, run, handle, time.monotonic())
         finally:
             signal.pthread_sigmask(signal.SIG_UNBLOCK, {signal.SIGINT})
 
@@ -2186,7 +2187,7 @@ def execute_plan(
             while todo and len(running) < jobs:
                 start(todo.pop(0))
             time.sleep(0.2)
-            for key, (proc, run, handle) in list(running.items()):
+            for key, (proc, run, handle, began) in list(running.items()):
                 if proc.poll() is None:
                     continue
                 handle.close()
@@ -2194,10 +2195,15 @@ def execute_plan(
                 if proc.returncode != 0:
                     failed.append((run, logs / f"{key}.log"))
                     bar.write(f"failed: {run.name} (exit {proc.returncode}; {logs / key}.log)")
+                else:
+                    bar.write(_finished_line(run, time.monotonic() - began, logs / f"{key}.log"))
                 bar.update(1)
-                bar.set_postfix_str(run.name[:60])
+            bar.set_postfix_str(
+                "running: " + "; ".join(run.name for _, run, _, _ in running.values()),
+                refresh=False,
+            )
     except KeyboardInterrupt:
-        for proc, _, handle in running.values():
+        for proc, _, handle, _ in running.values():
             with contextlib.suppress(ProcessLookupError):
                 os.killpg(proc.pid, signal.SIGTERM)
             proc.wait()
@@ -2214,6 +2220,15 @@ def execute_plan(
             f"{len(failed)} of {len(plan)} trainings failed (the others are cached; fix and "
             "rerun): " + "; ".join(f"{run.name} (log: {path})" for run, path in failed)
         )
+
+
+def _finished_line(run: PlannedRun, seconds: float, log_path: Path) -> str:
+    """The line ``--jobs`` prints when a worker has trained ``run``: its wall time beside the
+    plan's estimate, and the evaluation ATT its log ends with."""
+    found = re.findall(r"^done: eval ATT (\S+)$", log_path.read_text(), flags=re.M)
+    att = f", eval ATT {float(found[-1]):.2f} s" if found and found[-1] != "None" else ""
+    guess = f" (estimated {run.estimate / 60:.0f})" if run.estimate else ""
+    return f"done: {run.name}: {seconds / 60:.1f} min{guess}{att}"
 
 
 #: :func:`run_suites`' options that :func:`plan_suites` does not take.

@@ -720,20 +720,25 @@ def test_plan_estimates_from_like_runs_on_the_scenario_else_the_nearest_network_
 
 
 # ----------------------------------------------------------------------------- --jobs
-def test_jobs_train_the_plan_in_processes_and_give_the_serial_runs_tables(stored, tmp_path):
+def test_jobs_train_the_plan_in_processes_and_give_the_serial_runs_tables(stored, tmp_path, capsys):
     _, _, first = stored  # main + curves at seeds 0 and 1 (no RL baselines), in one process
     out = tmp_path / "out"
     argv = ["--suite", "main", "curves", "--budget", "quick", "--out", str(out), "--seeds", "0"]
     argv += ["1", "--no-rl-baselines", "--no-write", "--jobs", "2"]
+    kw = dict(budget="quick", out=out, seeds=(0, 1), rl_baselines=False)
+    names = sorted(run.name for run in paper_suite.plan_suites(["main", "curves"], **kw))
     assert paper_suite.main(argv) == 0
     logs = sorted((out / "logs").glob("*.log"))
     assert len(logs) == 4  # MAPPO ext and c2t at seeds 0 and 1, a process each
     assert all("done: eval ATT" in path.read_text() for path in logs)
+    said = re.findall(
+        r"^done: (.+): [\d.]+ min.*, eval ATT [\d.]+ s$", capsys.readouterr().out, re.M
+    )
+    assert sorted(said) == names  # a line for each training, with its wall time and ATT
     for key in ("main", "curves"):
         text = (out / f"{key}.md").read_text()
         assert all(line in text for line in first[key].tables[0])  # bit-identical figures
     # all trained: a rerun plans nothing and trains nothing
-    kw = dict(budget="quick", out=out, seeds=(0, 1), rl_baselines=False)
     assert paper_suite.plan_suites(["main", "curves"], **kw) == []
 
 
