@@ -1278,8 +1278,13 @@ def drop_missing(how: Combinable, rows: list[dict], seeds: tuple[int, ...]) -> l
     return out
 
 
-SCENARIO_OPTIONS = {"main": "--main-scenarios", "scale": "--scale-scenarios"}
-SCENARIO_OPTIONS |= {"curves": "--main-scenarios", "ablation": "--ablation-scenario"}
+#: The option that sets each combinable suite's scenarios (its key's ``-<scenario>`` part).
+SCENARIO_OPTIONS = {
+    "main": "--main-scenarios",
+    "scale": "--scale-scenarios",
+    "curves": "--main-scenarios",
+    "ablation": "--ablation-scenario",
+}
 
 
 def _other_scenarios_hint(folder: Path, suite: str) -> str:
@@ -2227,7 +2232,7 @@ def _finished_line(run: PlannedRun, seconds: float, log_path: Path) -> str:
     plan's estimate, and the evaluation ATT its log ends with."""
     found = re.findall(r"^done: eval ATT (\S+)$", log_path.read_text(), flags=re.M)
     att = f", eval ATT {float(found[-1]):.2f} s" if found and found[-1] != "None" else ""
-    guess = f" (estimated {run.estimate / 60:.0f})" if run.estimate else ""
+    guess = f" (estimated {run.estimate / 60:.0f} min)" if run.estimate else ""
     return f"done: {run.name}: {seconds / 60:.1f} min{guess}{att}"
 
 
