@@ -87,7 +87,6 @@ import hashlib
 import importlib.util
 import json
 import math
-import re
 import sys
 import time
 from collections.abc import Callable
@@ -1278,11 +1277,10 @@ def drop_missing(how: Combinable, rows: list[dict], seeds: tuple[int, ...]) -> l
     return out
 
 
-#: The option that sets each combinable suite's scenarios (its key's ``-<scenario>`` part).
+#: The option that sets each :data:`SUITE_SCENARIOS` field (a suite key's ``-<scenario>`` part).
 SCENARIO_OPTIONS = {
     "main": "--main-scenarios",
     "scale": "--scale-scenarios",
-    "curves": "--main-scenarios",
     "ablation": "--ablation-scenario",
 }
 
@@ -1290,7 +1288,7 @@ SCENARIO_OPTIONS = {
 def _other_scenarios_hint(folder: Path, suite: str) -> str:
     """What ``--combine-with`` could have meant when ``folder`` holds suite ``suite``'s runs on
     other scenarios only (``paper_suite_scale-newyork_16x3.json``): the option that picks each."""
-    option = SCENARIO_OPTIONS.get(suite)
+    option = SCENARIO_OPTIONS.get(SUITE_SCENARIOS[suite])
     found = sorted(
         {p.stem.removeprefix("paper_suite_") for p in folder.glob(f"paper_suite_{suite}-*.json")}
         | {p.stem for p in folder.glob(f"{suite}-*.json")}
@@ -2201,7 +2199,7 @@ def execute_plan(
                     failed.append((run, logs / f"{key}.log"))
                     bar.write(f"failed: {run.name} (exit {proc.returncode}; {logs / key}.log)")
                 else:
-                    bar.write(_finished_line(run, time.monotonic() - began, logs / f"{key}.log"))
+                    bar.write(_finished_line(run, time.monotonic() - began, out / "cache"))
                 bar.update(1)
             bar.set_postfix_str(
                 "running: " + "; ".join(run.name for _, run, _, _ in running.values()),
@@ -2227,11 +2225,13 @@ def execute_plan(
         )
 
 
-def _finished_line(run: PlannedRun, seconds: float, log_path: Path) -> str:
+def _finished_line(run: PlannedRun, seconds: float, cache: Path) -> str:
     """The line ``--jobs`` prints when a worker has trained ``run``: its wall time beside the
-    plan's estimate, and the evaluation ATT its log ends with."""
-    found = re.findall(r"^done: eval ATT (\S+)$", log_path.read_text(), flags=re.M)
-    att = f", eval ATT {float(found[-1]):.2f} s" if found and found[-1] != "None" else ""
+    plan's estimate, and the evaluation ATT its cached stage holds."""
+    from recipes.pipeline import Stage
+
+    found = (Stage(cache, "train", run.key).info().get("eval") or {}).get("att")
+    att = f", eval ATT {found:.2f} s" if found is not None else ""
     guess = f" (estimated {run.estimate / 60:.0f} min)" if run.estimate else ""
     return f"done: {run.name}: {seconds / 60:.1f} min{guess}{att}"
 
@@ -2285,16 +2285,13 @@ def _run_with_jobs(args: argparse.Namespace, common: dict) -> int:
     return 0
 
 
-def _print_plan(args: argparse.Namespace, parser: argparse.ArgumentParser, common: dict) -> int:
+def _print_plan(args: argparse.Namespace, common: dict) -> int:
     """``--plan``: :func:`plan_suites` printed by :func:`render_plan`."""
     import shlex
 
     suites = [s for s in SUITES if s in COMBINABLE] if "all" in args.suite else list(args.suite)
     options = _plan_options(common)
-    try:
-        plan = plan_suites(suites, **options)
-    except SuiteError as exc:
-        parser.error(str(exc))
+    plan = plan_suites(suites, **options)  # a SuiteError is main's to report
     seeds = options["seeds"] or BUDGETS[args.budget].seeds
     line = ["python", "benchmarks/paper_suite.py", "--suite", *suites, "--budget", args.budget]
     line += ["--out", args.out, "--seeds", *map(str, seeds)]
@@ -2423,7 +2420,7 @@ def main(argv: list[str] | None = None) -> int:
 
     try:
         if args.plan:
-            return _print_plan(args, parser, common)
+            return _print_plan(args, common)
         if args.jobs is not None:
             try:
                 return _run_with_jobs(args, common)
