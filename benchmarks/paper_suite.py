@@ -1285,21 +1285,43 @@ SCENARIO_OPTIONS = {
 }
 
 
-def _other_scenarios_hint(folder: Path, suite: str) -> str:
+def _other_scenarios_hint(folder: Path, suite: str, r: Runner) -> str:
     """What ``--combine-with`` could have meant when ``folder`` holds suite ``suite``'s runs on
-    other scenarios only (``paper_suite_scale-newyork_16x3.json``): the option that picks each."""
-    option = SCENARIO_OPTIONS.get(SUITE_SCENARIOS[suite])
-    found = sorted(
-        {p.stem.removeprefix("paper_suite_") for p in folder.glob(f"paper_suite_{suite}-*.json")}
-        | {p.stem for p in folder.glob(f"{suite}-*.json")}
-    )
-    if option is None or not found:
+    other scenarios only (``paper_suite_scale-newyork_16x3.json``, or the default run's
+    ``paper_suite_main.json`` when this run picked other scenarios): the option that picks each,
+    and, where this run's scenarios are part of a stored run's, how to train them for it."""
+    field_name = SUITE_SCENARIOS[suite]
+    option = SCENARIO_OPTIONS.get(field_name)
+    if option is None:
         return ""
-    picks = [f"{name} ({option} {name.split('-', 1)[1].replace('+', ' ')})" for name in found]
-    return (
+    default = getattr(SCENARIOS[r.budget_name], field_name)
+    default = (default,) if isinstance(default, str) else tuple(default)
+    found: dict[str, tuple[str, ...]] = {}
+    for path in [*folder.glob(f"paper_suite_{suite}*.json"), *folder.glob(f"{suite}*.json")]:
+        name = path.stem.removeprefix("paper_suite_")
+        if name == suite:
+            found[name] = default
+        elif name.startswith(f"{suite}-"):
+            found[name] = tuple(name.split("-", 1)[1].split("+"))
+    if not found:
+        return ""
+    picks = [
+        f"{name} ({option} {' '.join(found[name])}" + (", its default)" if name == suite else ")")
+        for name in sorted(found)
+    ]
+    hint = (
         f"; it holds suite {suite}'s runs on other scenarios than this run's: "
         f"{', '.join(picks)}; pass that option to combine with one"
     )
+    ours = getattr(r.scenarios, field_name)
+    ours = {ours} if isinstance(ours, str) else set(ours)
+    wider = [name for name in sorted(found) if ours < set(found[name])]
+    if wider:
+        hint += (
+            f". To train some of {wider[0]}'s scenarios for it, leave out --combine-with here, "
+            f"then write the tables with its {option} (and --from-cache --combine-with)"
+        )
+    return hint
 
 
 @dataclass
@@ -1325,7 +1347,7 @@ class StoredRun:
         if path is None:
             raise SuiteError(
                 f"--combine-with: no {' or '.join(names)} in {folder}"
-                + _other_scenarios_hint(folder, suite)
+                + _other_scenarios_hint(folder, suite, r)
             )
         try:
             data = json.loads(path.read_text())

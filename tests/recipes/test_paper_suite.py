@@ -669,6 +669,21 @@ def test_a_stored_run_on_other_scenarios_names_the_option_that_picks_it(tmp_path
     with pytest.raises(paper_suite.SuiteError) as err:  # nothing of this suite there: no hint
         paper_suite.plan_suites(["main"], budget="quick", out=tmp_path, combine_with=tmp_path)
     assert str(err.value).endswith(f"no paper_suite_main.json or main.json in {tmp_path}")
+    # part of a stored run's scenarios: the default run's, and one on two grids
+    for name in ("paper_suite_main.json", "paper_suite_main-grid_3x4+grid_4x4.json"):
+        (tmp_path / name).write_text("{}")
+    kw = dict(budget="quick", out=tmp_path, combine_with=tmp_path)
+    with pytest.raises(paper_suite.SuiteError) as err:
+        paper_suite.plan_suites(["main"], main_scenarios=("grid_4x4",), **kw)
+    message = str(err.value)
+    assert "no paper_suite_main-grid_4x4.json or main-grid_4x4.json" in message
+    assert "main (--main-scenarios grid_3x4, its default)" in message
+    assert "main-grid_3x4+grid_4x4 (--main-scenarios grid_3x4 grid_4x4)" in message
+    assert "To train some of main-grid_3x4+grid_4x4's scenarios for it, leave out" in message
+    with pytest.raises(paper_suite.SuiteError) as err:  # not part of either: no such advice
+        paper_suite.plan_suites(["main"], main_scenarios=("grid_3x4_surge",), **kw)
+    assert "main (--main-scenarios grid_3x4, its default)" in str(err.value)
+    assert "To train some" not in str(err.value)
 
 
 def test_a_missing_dataset_is_named_without_a_traceback(tmp_path, monkeypatch, capsys):
