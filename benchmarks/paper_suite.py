@@ -404,7 +404,7 @@ class Runner:
         ours = getattr(self.scenarios, field_name)
         if ours == getattr(SCENARIOS[self.budget_name], field_name):
             return suite
-        return f"{suite}-{'+'.join((ours,) if isinstance(ours, str) else ours)}"
+        return f"{suite}-{'+'.join(_scenario_names(ours))}"
 
     # -------------------------------------------------------------- cached stages
     def _cached(self, kind: str, name: str, key: str, compute) -> dict:
@@ -1277,6 +1277,11 @@ def drop_missing(how: Combinable, rows: list[dict], seeds: tuple[int, ...]) -> l
     return out
 
 
+def _scenario_names(field_value: str | tuple[str, ...]) -> tuple[str, ...]:
+    """A :class:`SuiteScenarios` field as a tuple of scenario names (``ablation`` holds one)."""
+    return (field_value,) if isinstance(field_value, str) else tuple(field_value)
+
+
 #: The option that sets each :data:`SUITE_SCENARIOS` field (a suite key's ``-<scenario>`` part).
 SCENARIO_OPTIONS = {
     "main": "--main-scenarios",
@@ -1294,8 +1299,7 @@ def _other_scenarios_hint(folder: Path, suite: str, r: Runner) -> str:
     option = SCENARIO_OPTIONS.get(field_name)
     if option is None:
         return ""
-    default = getattr(SCENARIOS[r.budget_name], field_name)
-    default = (default,) if isinstance(default, str) else tuple(default)
+    default = _scenario_names(getattr(SCENARIOS[r.budget_name], field_name))
     found: dict[str, tuple[str, ...]] = {}
     for path in [*folder.glob(f"paper_suite_{suite}*.json"), *folder.glob(f"{suite}*.json")]:
         name = path.stem.removeprefix("paper_suite_")
@@ -1313,8 +1317,7 @@ def _other_scenarios_hint(folder: Path, suite: str, r: Runner) -> str:
         f"; it holds suite {suite}'s runs on other scenarios than this run's: "
         f"{', '.join(picks)}; pass that option to combine with one"
     )
-    ours = getattr(r.scenarios, field_name)
-    ours = {ours} if isinstance(ours, str) else set(ours)
+    ours = set(_scenario_names(getattr(r.scenarios, field_name)))
     wider = [name for name in sorted(found) if ours < set(found[name])]
     if wider:
         hint += (
