@@ -36,7 +36,8 @@ content hash of what defines it, the code revision of the parts it ran included 
 runs shared by suites (the main suite's c2t run is the ablation's and the caption ablation's
 full row) run once. Configs are composed by Hydra (``recipes.config.compose_config``) from the
 same overrides a ``python -m recipes.mappo`` command line takes; each run's overrides are kept
-in its cache folder's ``done.json``.
+in its cache folder's ``done.json``, with its wall time summed over every attempt (a killed
+run's rerun counts the killed part too; ``elapsed.json`` keeps it, :class:`AttemptClock`).
 
 Outputs: ``--out``/<suite>.md and .json, figures as PNG beside them; with ``--budget paper``
 also a dated block per suite in ``benchmarks/RESULTS.md`` (date, machine, commit, budget,
@@ -68,13 +69,14 @@ suites (the controllers always run); ``--from-cache`` trains nothing, and the ma
 and ablation tables hold the trainings the cache has (each row with the seeds found), e.g. those
 run by separate processes through :class:`Runner`; both combine with ``--combine-with``.
 
-``--plan`` trains and writes nothing: the trainings of the main, scale, curves and ablation
-suites that the cache lacks at ``--seeds`` (less what a ``--combine-with`` run holds), each with
-its wall time estimated from the cache's like runs and a ``--no-write`` command that trains it
-alone (run several at once: they share the cache), then the ``--from-cache`` command that writes
-the tables (:func:`plan_suites`). ``--jobs N`` trains that list N at a time, a process each
-(longest first; logs in ``--out``/logs), then writes those suites' tables from the cache and
-runs the other suites named here: ``--suite all --budget paper --jobs 8`` is the whole suite on
+``--plan`` trains and writes nothing: the trainings of the suites named (``all``: every suite)
+that the cache lacks at ``--seeds`` (less what a ``--combine-with`` run holds), each with its
+wall time estimated from the cache's like runs and a ``--no-write`` command that trains it alone
+(run several at once: they share the cache), then the commands that write the tables: the main,
+scale, curves and ablation ones ``--from-cache``, the transfer, stress and caption ones by a run
+that finds its trainings cached and evaluates what it lacks (:func:`plan_suites`). ``--jobs N``
+trains that list N at a time, a process each (longest first; logs in ``--out``/logs), then
+writes the tables the same way: ``--suite all --budget paper --jobs 8`` is the whole suite on
 eight cores (:func:`execute_plan`).
 """
 
@@ -88,6 +90,7 @@ import importlib.util
 import json
 import math
 import sys
+import threading
 import time
 from collections.abc import Callable
 from dataclasses import asdict, dataclass, field, replace
@@ -347,8 +350,80 @@ class RunLog:
 
     kind: str
     name: str
-    seconds: float
+    seconds: float  # over all its attempts (:class:`AttemptClock`)
     cached: bool
+    attempts: int = 1  # processes it took (a killed or failed one's rerun resumes it)
+    # an attempt before this bookkeeping was there left no time: ``seconds`` is too short
+    untimed: bool = False
+
+
+#: The file in a cached stage's folder that :class:`AttemptClock` keeps.
+ELAPSED_FILE = "elapsed.json"
+
+
+class AttemptClock:
+    """The wall time spent on one cached stage over every attempt at it.
+
+    A training that is killed (Ctrl-C, ``kill``, a lost machine) or fails resumes from its
+    checkpoint on a rerun; timing only the last attempt would understate its cost (and the
+    plan's estimates drawn from it). The clock keeps ``<folder>/elapsed.json`` (the seconds
+    and attempts so far), rewritten every ``every`` seconds from a background thread, so that
+    a process killed outright loses at most that much, and once more when the attempt ends,
+    however it ends. A folder that already holds files but no ``elapsed.json`` was worked on
+    before the clock existed: :attr:`untimed` says that its earlier time is unknown.
+
+    Used as a context manager around the stage's computation; :meth:`total` is the seconds of
+    the earlier attempts plus this one's so far."""
+
+    def __init__(self, folder: Path, every: float = 30.0) -> None:
+        self.path = folder / ELAPSED_FILE
+        self.every = every
+        self.prior, earlier = 0.0, 0
+        self.untimed = False
+        if self.path.exists():
+            try:
+                saved = json.loads(self.path.read_text())
+                self.prior, earlier = float(saved["seconds"]), int(saved["attempts"])
+                self.untimed = bool(saved.get("untimed", False))
+            except (OSError, ValueError, KeyError, TypeError):  # torn or foreign: start again
+                self.untimed = True
+        elif folder.exists() and any(folder.iterdir()):
+            self.untimed = True
+        self.attempts = earlier + 1
+        self._t0 = time.perf_counter()
+        self._stop = threading.Event()
+        self._thread: threading.Thread | None = None
+
+    def total(self) -> float:
+        """Seconds spent on the stage: the earlier attempts' and this one's so far."""
+        return self.prior + time.perf_counter() - self._t0
+
+    def save(self) -> None:
+        """Write the time so far to ``elapsed.json`` (atomically)."""
+        from c2t_env.files import atomic_write_text
+
+        state = {"seconds": self.total(), "attempts": self.attempts, "untimed": self.untimed}
+        atomic_write_text(self.path, json.dumps(state))
+
+    def _beat(self) -> None:
+        while not self._stop.wait(self.every):
+            with contextlib.suppress(OSError):  # a full disk must not stop the stage itself
+                self.save()
+
+    def __enter__(self) -> AttemptClock:
+        self.path.parent.mkdir(parents=True, exist_ok=True)
+        self._t0 = time.perf_counter()
+        self.save()
+        self._thread = threading.Thread(target=self._beat, name="attempt-clock", daemon=True)
+        self._thread.start()
+        return self
+
+    def __exit__(self, *exc: object) -> None:
+        self._stop.set()
+        if self._thread is not None:
+            self._thread.join()
+        with contextlib.suppress(OSError):
+            self.save()
 
 
 @dataclass
@@ -372,6 +447,8 @@ class Runner:
     runs: list[RunLog] = field(default_factory=list)
     # the trainings that :attr:`peek` did not find, in the order asked for (:func:`plan_suites`)
     missing: list[PlannedRun] = field(default_factory=list)
+    # how often (s) a stage being computed saves its wall time so far (:class:`AttemptClock`)
+    heartbeat: float = 30.0
 
     def __post_init__(self) -> None:
         self.budget = BUDGETS[self.budget_name]
@@ -413,16 +490,19 @@ class Runner:
         stage = Stage(self.cache, kind, key)
         if stage.done:
             info = stage.info()
-            self.runs.append(RunLog(kind, name, float(info.get("seconds", 0.0)), True))
+            seconds, attempts = float(info.get("seconds", 0.0)), int(info.get("attempts", 1))
+            untimed = bool(info.get("untimed", False))
+            self.runs.append(RunLog(kind, name, seconds, True, attempts, untimed))
             return info
         if self.peek and kind == "train":
             return {"eval": None, "history": None}
         self.log(f"[{kind}] {name}")
-        t = time.perf_counter()
         stage.dir.mkdir(parents=True, exist_ok=True)
-        info = compute(stage.dir)
-        info["seconds"] = time.perf_counter() - t
-        self.runs.append(RunLog(kind, name, info["seconds"], False))
+        with AttemptClock(stage.dir, self.heartbeat) as clock:
+            info = compute(stage.dir)
+        # over every attempt: a rerun that resumed a killed training counts the killed part
+        info.update(seconds=clock.total(), attempts=clock.attempts, untimed=clock.untimed)
+        self.runs.append(RunLog(kind, name, info["seconds"], False, clock.attempts, clock.untimed))
         return stage.finish(info)
 
     def scorer(self, scenario: str, options: dict | None = None):
@@ -790,12 +870,11 @@ def frames_to_reach(history: list[dict], threshold: float) -> int | None:
     return None
 
 
-def suite_transfer(r: Runner, seeds: tuple[int, ...]) -> SuiteResult:
-    """Table transfer: the source scenario's scorer on the target scenario."""
+def _transfer_arms(r: Runner) -> tuple[Any, dict[str, list[str]]]:
+    """The target's scorer stages and the transfer arms' reward overrides (label -> them)."""
     source, target = r.scenarios.transfer
     src = r.scorer(source)
     tgt = r.scorer(target)
-    threshold = r.controller("maxpressure", target)["att"]
     arms: dict[str, list[str]] = {
         "ext-only": ["reward=ext"],
         "C2T zero-shot": _c2t(src),
@@ -803,6 +882,25 @@ def suite_transfer(r: Runner, seeds: tuple[int, ...]) -> SuiteResult:
         "C2T (1% prefs)": _fine_tuned(r, src, tgt),
         "Fusion (50/50)": _fusion(src, tgt),
     }
+    return tgt, arms
+
+
+def trainings_transfer(r: Runner, seeds: tuple[int, ...]) -> dict[str, list[dict]]:
+    """The transfer suite's trainings on the target scenario: arm -> a run per seed."""
+    target = r.scenarios.transfer[1]
+    _, arms = _transfer_arms(r)
+    return {
+        label: [r.train(target, s, reward, rows=((label,),)) for s in seeds]
+        for label, reward in arms.items()
+    }
+
+
+def suite_transfer(r: Runner, seeds: tuple[int, ...]) -> SuiteResult:
+    """Table transfer: the source scenario's scorer on the target scenario."""
+    source, target = r.scenarios.transfer
+    tgt, arms = _transfer_arms(r)
+    trained = trainings_transfer(r, seeds)
+    threshold = r.controller("maxpressure", target)["att"]
     agreement = transfer_agreement(tgt, arms, r.budget.transfer_fraction)
     header = [
         "method",
@@ -814,8 +912,7 @@ def suite_transfer(r: Runner, seeds: tuple[int, ...]) -> SuiteResult:
         "paper",
     ]
     body, rows = [], []
-    for label, reward in arms.items():
-        runs = [r.train(target, s, reward) for s in seeds]
+    for label, runs in trained.items():
         v = _rows_mean([run["eval"] for run in runs])
         reach = [frames_to_reach(run["history"], threshold) for run in runs]
         reached = [x for x in reach if x is not None]
@@ -985,12 +1082,7 @@ def suite_stress(r: Runner, seeds: tuple[int, ...]) -> SuiteResult:
     ]
     body, rows, figures = [], [], []
     b = r.budget
-    for scenario in r.scenarios.stress:
-        scorer = r.scorer(scenario)
-        policies = {
-            "MAPPO ext": [r.train(scenario, s, ["reward=ext"]) for s in seeds],
-            "MAPPO c2t": [r.train(scenario, s, _c2t(scorer)) for s in seeds],
-        }
+    for scenario, policies in trainings_stress(r, seeds).items():
         panels: dict[str, dict[str, list[dict]]] = {}
         for setting, seconds in (("surge", b.surge_seconds), ("24h", b.day_seconds)):
             variant = f"{scenario}_{setting}"
@@ -1026,6 +1118,19 @@ def suite_stress(r: Runner, seeds: tuple[int, ...]) -> SuiteResult:
         "P10 below reward.ttc_min or a harsh acceleration) was on, over the episode."
     ]
     return SuiteResult("stress", [note, _table(header, body)], rows, figures)
+
+
+def trainings_stress(r: Runner, seeds: tuple[int, ...]) -> dict[str, dict[str, list[dict]]]:
+    """The stress suite's trainings (the main suite's MAPPO runs on each stress scenario, which
+    the stress variants evaluate): scenario -> {label: a run per seed}."""
+    out: dict[str, dict[str, list[dict]]] = {}
+    for scenario in r.scenarios.stress:
+        arms = {"MAPPO ext": ["reward=ext"], "MAPPO c2t": _c2t(r.scorer(scenario))}
+        out[scenario] = {
+            label: [r.train(scenario, s, reward, rows=((scenario, label),)) for s in seeds]
+            for label, reward in arms.items()
+        }
+    return out
 
 
 def _overall_mask_rate(series: dict | None) -> float | None:
@@ -1087,12 +1192,12 @@ def render_ablation(r: Runner, rows: list[dict], seeds: tuple[int, ...]) -> Suit
 
 def suite_captions(r: Runner, seeds: tuple[int, ...]) -> SuiteResult:
     """Table caption_ablation: scorer variants, offline agreement and downstream control."""
-    scenario = r.scenarios.captions
     header = ["model", "AUC", "Spearman", "ATT (s)", "AWT (s)", "paper AUC/Spearman/ATT/AWT"]
     body, rows = [], []
+    trained = trainings_captions(r, seeds)
     for label, options in CAPTION_ARMS.items():
-        scorer = r.scorer(scenario, options)
-        runs = [r.train(scenario, s, _c2t(scorer))["eval"] for s in seeds]
+        scorer, trainings = trained[label]
+        runs = [run["eval"] for run in trainings]
         v = _rows_mean(runs, ("att", "awt"))
         auc, rho = scorer.metrics.get("val_auc"), scorer.metrics.get("val_spearman")
         paper = PAPER_CAPTIONS.get(label)
@@ -1114,6 +1219,18 @@ def suite_captions(r: Runner, seeds: tuple[int, ...]) -> SuiteResult:
         "what else tells its two rows apart."
     ]
     return SuiteResult("captions", [note, _table(header, body)], rows)
+
+
+def trainings_captions(r: Runner, seeds: tuple[int, ...]) -> dict[str, tuple[Any, list[dict]]]:
+    """The caption ablation's trainings (the C2T reward with each arm's scorer):
+    arm -> (its scorer stages, a run per seed)."""
+    scenario = r.scenarios.captions
+    out = {}
+    for label, options in CAPTION_ARMS.items():
+        scorer = r.scorer(scenario, options)
+        runs = [r.train(scenario, s, _c2t(scorer), rows=((label,),)) for s in seeds]
+        out[label] = (scorer, runs)
+    return out
 
 
 def suite_curves(r: Runner, seeds: tuple[int, ...]) -> SuiteResult:
@@ -1248,6 +1365,17 @@ COMBINABLE = {
         lambda row: f"MAPPO {row['reward']}",
         ("MAPPO ext", "MAPPO c2t"),
     ),
+}
+
+
+#: Every suite whose trainings :func:`plan_suites` lists (and ``--jobs`` trains in processes of
+#: their own): the :data:`COMBINABLE` suites' rows ask for theirs; for the others, the function
+#: that asks for them (the suite itself then only evaluates and tabulates).
+PLANNABLE: dict[str, Callable[[Runner, tuple[int, ...]], Any]] = {
+    **{name: how.rows for name, how in COMBINABLE.items()},
+    "transfer": trainings_transfer,
+    "stress": trainings_stress,
+    "captions": trainings_captions,
 }
 
 
@@ -1737,10 +1865,12 @@ def _checked_options(
     rl_baselines: bool,
     from_cache: bool,
     flag: str = "--from-cache",
+    allowed: Any = None,
 ) -> list[str]:
     """:func:`run_suites`' options checked (a :class:`SuiteError` names the bad one); returns
-    the suites (``all`` expanded). ``from_cache``: only the :data:`COMBINABLE` suites, else an
-    error naming ``flag``."""
+    the suites (``all`` expanded). ``from_cache``: only the ``allowed`` suites (default: the
+    :data:`COMBINABLE` ones), else an error naming ``flag``."""
+    allowed = COMBINABLE if allowed is None else allowed
     if "all" in suites:
         suites = list(SUITES)
     bad = [s for s in suites if s not in SUITE_FUNCS]
@@ -1779,11 +1909,11 @@ def _checked_options(
         dqn = [m for m in methods if m in RL_BASELINES or m in RL_C2T]
         if dqn and not rl_baselines:
             raise SuiteError(f"--methods {', '.join(dqn)} are RL baselines: drop --no-rl-baselines")
-    if from_cache and any(s not in COMBINABLE for s in suites):
+    if from_cache and any(s not in allowed for s in suites):
         raise SuiteError(
-            f"{flag} takes the {', '.join(COMBINABLE)} suites (their trainings looked up in the "
+            f"{flag} takes the {', '.join(allowed)} suites (their trainings looked up in the "
             "cache); "
-            f"not {', '.join(s for s in suites if s not in COMBINABLE)}"
+            f"not {', '.join(s for s in suites if s not in allowed)}"
         )
     return suites
 
@@ -1802,9 +1932,11 @@ def _suite_runner(
     methods: tuple[str, ...] | None = None,
     from_cache: bool = False,
     flag: str = "--from-cache",
+    allowed: Any = None,
 ) -> tuple[list[str], Runner]:
-    """The options checked (:func:`_checked_options`) and the :class:`Runner` they make
-    (``from_cache``: one that trains nothing, :attr:`Runner.peek`); returns the suites too."""
+    """The options checked (:func:`_checked_options`, ``allowed`` its suites with
+    ``from_cache``) and the :class:`Runner` they make (``from_cache``: one that trains nothing,
+    :attr:`Runner.peek`); returns the suites too."""
     suites = _checked_options(
         suites,
         budget,
@@ -1815,6 +1947,7 @@ def _suite_runner(
         rl_baselines,
         from_cache,
         flag,
+        allowed,
     )
     runner = Runner(
         Path(out).resolve(),
@@ -1934,7 +2067,7 @@ def run_suites(
             )
         timing = _table(
             ["run", "kind", "wall (s)", "from the cache"],
-            [[x.name, x.kind, f"{x.seconds:.1f}", "yes" if x.cached else "no"] for x in runs],
+            [[x.name, x.kind, _wall_cell(x), "yes" if x.cached else "no"] for x in runs],
         )
         tables = [*result.tables, timing]
         text = "\n\n".join("\n".join(t) for t in tables)
@@ -1964,15 +2097,25 @@ def run_suites(
     return results
 
 
+def _wall_cell(run: RunLog) -> str:
+    """A run's wall time for the timing table, with its attempts where it took several."""
+    cell = f"{run.seconds:.1f}"
+    if run.untimed:
+        return f"{cell} (resumed; an earlier attempt was not timed)"
+    return f"{cell} (over {run.attempts} attempts)" if run.attempts > 1 else cell
+
+
 def _finished_trainings(cache: Path) -> list[dict]:
-    """The trainings ``cache`` holds: each one's recipe, overrides and wall time (s)."""
+    """The trainings ``cache`` holds: each one's recipe, overrides and wall time (s); not the
+    ones whose wall time misses an untimed earlier attempt (:class:`AttemptClock`)."""
     found = []
     for done in sorted(cache.glob("train-*/done.json")):
         try:
             info = json.loads(done.read_text())
         except (OSError, json.JSONDecodeError):  # a folder being written: not a finished run
             continue
-        if isinstance(info, dict) and "overrides" in info and "seconds" in info:
+        timed = isinstance(info, dict) and not info.get("untimed", False)
+        if timed and "overrides" in info and "seconds" in info:
             found.append(
                 {
                     "recipe": info.get("recipe", "mappo"),
@@ -2050,10 +2193,10 @@ def plan_suites(
     need it, a ``paper_suite.py`` command line that trains it in a process of its own
     (``--no-write``; the main and scale suites' by method, scenario and seed, the others' by
     suite and seed, with what else of that seed the cache lacks) and its wall time estimated
-    from the cache's finished runs alike (:func:`estimate_wall`). ``all``: the
-    :data:`COMBINABLE` suites."""
+    from the cache's finished runs alike (:func:`estimate_wall`). Any suite (``all``: every
+    one, :data:`PLANNABLE`); ``combine_with`` applies to the :data:`COMBINABLE` ones."""
     if "all" in suites:
-        suites = [s for s in SUITES if s in COMBINABLE]
+        suites = [s for s in SUITES if s in PLANNABLE]
     suites, runner = _suite_runner(
         suites,
         budget,
@@ -2066,6 +2209,7 @@ def plan_suites(
         methods=methods,
         from_cache=True,
         flag="--plan",
+        allowed=PLANNABLE,
     )
     seeds = tuple(seeds) if seeds else runner.budget.seeds
     held: set[tuple] = set()  # (suite, row name, seed) that the stored runs hold
@@ -2073,7 +2217,7 @@ def plan_suites(
         where = Path(combine_with)
         if not where.exists():
             raise SuiteError(f"--combine-with: {where} does not exist")
-        for name in suites:
+        for name in (s for s in suites if s in COMBINABLE):
             stored, how = StoredRun.find(where, runner.key(name), runner, name), COMBINABLE[name]
             for row in stored.data["rows"]:
                 if not how.seed_free(row):
@@ -2081,7 +2225,7 @@ def plan_suites(
     planned: dict[str, PlannedRun] = {}
     for name in suites:  # each suite's rows ask for their trainings, naming the rows
         runner.missing = []
-        COMBINABLE[name].rows(runner, seeds)
+        PLANNABLE[name](runner, seeds)
         for run in runner.missing:
             first = planned.setdefault(run.key, replace(run, rows=[]))
             first.rows.extend((name, row) for row in run.rows)
@@ -2105,17 +2249,21 @@ def plan_suites(
                 f"{base} --suite {suite} --{suite}-scenarios {place} --seeds {seed} "
                 f"--methods '{label}' --no-write"
             )
-        else:  # the ablation's: that seed's arms the cache lacks
-            where = f" --ablation-scenario {ablation_scenario}" if ablation_scenario else ""
+        else:  # the ablation's (and the others'): that seed's arms the cache lacks
+            where = ""
+            if suite == "ablation" and ablation_scenario:
+                where = f" --ablation-scenario {ablation_scenario}"
             run.command = f"{base} --suite {suite}{where} --seeds {seed} --no-write"
         kept.append(run)
     return kept
 
 
-def render_plan(plan: list[PlannedRun], assemble: str) -> str:
+def render_plan(plan: list[PlannedRun], assemble: str | list[str]) -> str:
     """:func:`plan_suites`' trainings as a table with their estimated wall times, the total, and
     the commands: each distinct one trains its part alone (several can run at once: they share
-    the cache), then ``assemble`` writes the tables from the cache."""
+    the cache), then the ``assemble`` command(s) write the tables, training nothing (the
+    :data:`COMBINABLE` suites' from the cache; the others evaluate what they lack)."""
+    assemble = [assemble] if isinstance(assemble, str) else list(assemble)
     if not plan:
         return "Nothing to train: the cache holds every training of these suites and seeds.\n"
     rows = [
@@ -2138,7 +2286,8 @@ def render_plan(plan: list[PlannedRun], assemble: str) -> str:
         + ". Each estimate is the median wall time of the cache's finished runs of the same "
         "recipe, algorithm, iterations and horizon (and reward, where any), on its scenario "
         "where any ran there, else on the network nearest in size, scaled by the ratio of "
-        "signals (rougher), as they ran on this machine; a resumed run counts its last part."
+        "signals (rougher), as they ran on this machine; a resumed run counts every attempt "
+        "(one whose earlier attempt was not timed is left out)."
     )
     commands = list(dict.fromkeys(run.command for run in plan))
     return "\n".join(
@@ -2151,7 +2300,7 @@ def render_plan(plan: list[PlannedRun], assemble: str) -> str:
             *(f"  {c}" for c in commands),
             "",
             "then write the tables, training nothing:",
-            f"  {assemble}",
+            *(f"  {c}" for c in assemble),
             "",
         ]
     )
@@ -2255,9 +2404,14 @@ def _finished_line(run: PlannedRun, seconds: float, cache: Path) -> str:
     plan's estimate, and the evaluation ATT its cached stage holds."""
     from recipes.pipeline import Stage
 
-    found = (Stage(cache, "train", run.key).info().get("eval") or {}).get("att")
+    info = Stage(cache, "train", run.key).info()
+    found = (info.get("eval") or {}).get("att")
     att = f", eval ATT {found:.2f} s" if found is not None else ""
     guess = f" (estimated {run.estimate / 60:.0f} min)" if run.estimate else ""
+    attempts = int(info.get("attempts", 1))
+    if attempts > 1:  # a resumed run: its earlier attempts' time too
+        earlier = " (one untimed)" if info.get("untimed") else ""
+        guess += f", {float(info['seconds']) / 60:.1f} min over {attempts} attempts{earlier}"
     return f"done: {run.name}: {seconds / 60:.1f} min{guess}{att}"
 
 
@@ -2283,7 +2437,8 @@ def _run_planned_cli(spec: str) -> int:
 
 def _run_with_jobs(args: argparse.Namespace, common: dict) -> int:
     """``--jobs N``: :func:`plan_suites`, :func:`execute_plan`, then the tables: the
-    :data:`COMBINABLE` suites from the cache, the others run here."""
+    :data:`COMBINABLE` suites from the cache, the others run here (their trainings cached by
+    then: what is left is their evaluations)."""
     suites = _checked_options(  # every option checked before anything trains
         list(args.suite),
         args.budget,
@@ -2294,7 +2449,7 @@ def _run_with_jobs(args: argparse.Namespace, common: dict) -> int:
         common["rl_baselines"],
         False,
     )
-    planned = [s for s in suites if s in COMBINABLE]
+    planned = [s for s in suites if s in PLANNABLE]
     if planned:
         plan = plan_suites(planned, **_plan_options(common))
         known = sum(run.estimate or 0.0 for run in plan)
@@ -2303,7 +2458,9 @@ def _run_with_jobs(args: argparse.Namespace, common: dict) -> int:
             "of wall time one after another, as estimated from the cache's like runs)"
         )
         execute_plan(plan, args.jobs, budget=args.budget, out=args.out)
-        run_suites(planned, from_cache=True, **common)
+    combinable = [s for s in suites if s in COMBINABLE]
+    if combinable:
+        run_suites(combinable, from_cache=True, **common)
     others = [s for s in suites if s not in COMBINABLE]
     if others:
         run_suites(others, **{**common, "combine_with": None})
@@ -2314,22 +2471,38 @@ def _print_plan(args: argparse.Namespace, common: dict) -> int:
     """``--plan``: :func:`plan_suites` printed by :func:`render_plan`."""
     import shlex
 
-    suites = [s for s in SUITES if s in COMBINABLE] if "all" in args.suite else list(args.suite)
+    suites = [s for s in SUITES if s in PLANNABLE] if "all" in args.suite else list(args.suite)
     options = _plan_options(common)
     plan = plan_suites(suites, **options)  # a SuiteError is main's to report
     seeds = options["seeds"] or BUDGETS[args.budget].seeds
-    line = ["python", "benchmarks/paper_suite.py", "--suite", *suites, "--budget", args.budget]
-    line += ["--out", args.out, "--seeds", *map(str, seeds)]
-    for flag, value in (
-        ("--main-scenarios", args.main_scenarios),
-        ("--scale-scenarios", args.scale_scenarios),
-        ("--ablation-scenario", [args.ablation_scenario] if args.ablation_scenario else None),
-        ("--methods", args.methods),
-    ):
-        line += [flag, *value] if value else []
-    line += ["--no-rl-baselines"] if args.no_rl_baselines else []
-    line += ["--combine-with", args.combine_with] if args.combine_with else []
-    print(render_plan(plan, shlex.join([*line, "--from-cache"])), end="")
+
+    def line(which: list[str], stored: bool) -> list[str]:
+        """The command that writes ``which``'s tables (``stored``: from the cache, with the
+        stored run; else run, training nothing the plan lists, evaluating what it lacks)."""
+        out = ["python", "benchmarks/paper_suite.py", "--suite", *which, "--budget", args.budget]
+        out += ["--out", args.out, "--seeds", *map(str, seeds)]
+        for flag, value, where in (
+            ("--main-scenarios", args.main_scenarios, ("main", "curves")),
+            ("--scale-scenarios", args.scale_scenarios, ("scale",)),
+            (
+                "--ablation-scenario",
+                [args.ablation_scenario] if args.ablation_scenario else None,
+                ("ablation",),
+            ),
+            ("--methods", args.methods, ("main", "scale")),
+        ):
+            out += [flag, *value] if value and any(s in where for s in which) else []
+        out += ["--no-rl-baselines"] if args.no_rl_baselines else []
+        if stored:
+            out += ["--combine-with", args.combine_with] if args.combine_with else []
+            out += ["--from-cache"]
+        return out
+
+    combinable = [s for s in suites if s in COMBINABLE]
+    others = [s for s in suites if s not in COMBINABLE]
+    assemble = [shlex.join(line(combinable, True))] if combinable else []
+    assemble += [shlex.join(line(others, False))] if others else []
+    print(render_plan(plan, assemble), end="")
     return 0
 
 
@@ -2398,11 +2571,11 @@ def main(argv: list[str] | None = None) -> int:
     parser.add_argument(
         "--plan",
         action="store_true",
-        help="train nothing and write nothing: list the trainings of the main, scale, curves and "
-        "ablation suites (those of --suite; all: the four) that --out's cache lacks at --seeds, "
-        "each with its estimated wall time (the median of the cache's like runs) and a command "
-        "that trains it in a process of its own, then the --from-cache command that writes the "
-        "tables",
+        help="train nothing and write nothing: list the trainings of the --suite suites (all: "
+        "every one) that --out's cache lacks at --seeds, each with its estimated wall time (the "
+        "median of the cache's like runs) and a command that trains it in a process of its own, "
+        "then the commands that write the tables (the main, scale, curves and ablation ones "
+        "--from-cache; the others evaluate what they lack)",
     )
     parser.add_argument(
         "--jobs",
@@ -2411,8 +2584,8 @@ def main(argv: list[str] | None = None) -> int:
         help="train what --plan lists N at a time, each in a process of its own (logs: "
         "--out/logs/<key>.log; longest first), then write the main, scale, curves and ablation "
         "tables from the cache as --from-cache does (with --combine-with's stored seeds) and run "
-        "the other suites of --suite here; N: the cores to use (a training runs one torch thread, "
-        "experiment.threads=1)",
+        "the other suites of --suite here (their evaluations); N: the cores to use (a training "
+        "runs one torch thread, experiment.threads=1)",
     )
     parser.add_argument("--run-planned", metavar="SPEC", help=argparse.SUPPRESS)  # --jobs' workers
     args = parser.parse_args(argv)

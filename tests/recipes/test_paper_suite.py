@@ -594,12 +594,26 @@ def test_plan_lists_the_trainings_the_cache_lacks_and_a_command_trains_one(plann
         paper_suite.plan_suites(["main", "curves", "ablation"], budget="quick", out=out, seeds=(0,))
         == []
     )
-    # all: the four suites of per-seed trainings; the scale suite's trainings on its own network
-    # are the ones left (its zero-shot rows' source runs are the main suite's)
+    # all: every suite; the stress suite's trainings are the main suite's (cached), the scale
+    # suite's are on its own network (its zero-shot rows' source runs are the main suite's), and
+    # so are the transfer's (its target; ext-only and the target scorer's are the scale suite's)
     every = paper_suite.plan_suites(["all"], budget="quick", out=out, seeds=(0,))
-    assert {suite for run in every for suite in run.suites} == {"scale"}
-    assert len(every) == len(paper_suite.SCALE_METHODS)
-    assert all(run.scenario == "grid_4x4" and "--suite scale" in run.command for run in every)
+    assert {suite for run in every for suite in run.suites} == {"scale", "transfer", "captions"}
+    scale = [run for run in every if "scale" in run.suites]
+    assert len(scale) == len(paper_suite.SCALE_METHODS)
+    assert all(run.scenario == "grid_4x4" and "--suite scale" in run.command for run in scale)
+    transfer = {row[0] for run in every for suite, row in run.rows if suite == "transfer"}
+    assert transfer == {"ext-only", "C2T zero-shot", "C2T target scorer", "C2T (1% prefs)"} | {
+        "Fusion (50/50)"
+    }
+    # the caption arms with a scorer of their own (the fusion and full arms are the main c2t's)
+    captions = [run for run in every if run.suites == ["captions"]]
+    assert {run.rows[0][1][0] for run in captions} == {
+        "Numeric-only",
+        "Caption-only",
+        "Shuffled / No-units",
+    }
+    assert all(run.command.endswith("--suite captions --seeds 0 --no-write") for run in captions)
     plan = paper_suite.plan_suites(
         ["main", "curves", "ablation"], budget="quick", out=out, seeds=(0, 5)
     )
@@ -646,8 +660,10 @@ def test_plan_leaves_out_what_a_stored_run_holds(stored, planned):
 
 
 def test_plan_options_are_checked(tmp_path, capsys):
-    with pytest.raises(paper_suite.SuiteError, match="--plan takes the main"):
-        paper_suite.plan_suites(["stress"], budget="quick", out=tmp_path)
+    with pytest.raises(paper_suite.SuiteError, match="--suite: unknown nowhere"):
+        paper_suite.plan_suites(["nowhere"], budget="quick", out=tmp_path)
+    with pytest.raises(paper_suite.SuiteError, match=r"--from-cache takes the main, .* not stress"):
+        paper_suite.run_suites(["stress"], budget="quick", out=tmp_path, from_cache=True)
     with pytest.raises(SystemExit):
         paper_suite.main(["--suite", "main", "--plan", "--from-cache", "--out", str(tmp_path)])
     assert "drop --from-cache" in capsys.readouterr().err
@@ -793,3 +809,87 @@ def test_ctrl_c_stops_the_running_jobs(tmp_path):
     for key in keys:  # no worker left behind
         found = subprocess.run(["pgrep", "-f", key], capture_output=True, text=True).stdout
         assert not found.strip(), key
+
+
+# ----------------------------------------------------------------------------- wall time
+def test_a_resumed_stage_counts_the_wall_time_of_every_attempt(tmp_path):
+    import time
+
+    runner = paper_suite.Runner(tmp_path / "out", "quick", log=lambda m: None, heartbeat=0.05)
+
+    def crash(folder):
+        time.sleep(0.2)
+        raise RuntimeError("killed halfway")
+
+    with pytest.raises(RuntimeError, match="killed halfway"):
+        runner._cached("train", "t", "k1", crash)
+    folder = runner.cache / "train-k1"
+    first = json.loads((folder / paper_suite.ELAPSED_FILE).read_text())
+    assert first["attempts"] == 1 and first["seconds"] >= 0.2 and not first["untimed"]
+    info = runner._cached("train", "t", "k1", lambda folder: {"overrides": [], "eval": {}})
+    assert info["attempts"] == 2 and info["seconds"] >= first["seconds"]
+    assert not info["untimed"]
+    log = runner.runs[-1]
+    assert (log.attempts, log.cached, log.seconds) == (2, False, info["seconds"])
+    assert paper_suite._wall_cell(log) == f"{info['seconds']:.1f} (over 2 attempts)"
+    again = runner._cached("train", "t", "k1", crash)  # done: from the cache, not recomputed
+    assert again["attempts"] == 2 and runner.runs[-1].cached and runner.runs[-1].attempts == 2
+    assert [x["seconds"] for x in paper_suite._finished_trainings(runner.cache)] == [
+        info["seconds"]
+    ]
+
+
+def test_a_killed_attempt_leaves_its_time_and_an_untimed_one_is_named(tmp_path):
+    import signal
+    import subprocess
+    import time
+
+    folder = tmp_path / "train-k2"
+    code = (
+        f"import sys, time; sys.path.insert(0, {str(BENCH)!r}); import paper_suite; "
+        f"clock = paper_suite.AttemptClock(__import__('pathlib').Path({str(folder)!r}), 0.05); "
+        "clock.__enter__(); time.sleep(600)"
+    )
+    proc = subprocess.Popen([sys.executable, "-c", code])
+    path, deadline = folder / paper_suite.ELAPSED_FILE, time.monotonic() + 120
+    while not (path.exists() and json.loads(path.read_text())["seconds"] > 0.3):
+        assert proc.poll() is None and time.monotonic() < deadline
+        time.sleep(0.05)
+    proc.send_signal(signal.SIGKILL)  # no exit handler runs: only the heartbeat saved its time
+    proc.wait()
+    clock = paper_suite.AttemptClock(folder)
+    assert clock.prior > 0.3 and clock.attempts == 2 and not clock.untimed
+    # a folder a run worked on before the clock existed: its time so far is unknown
+    old = tmp_path / "out" / "cache" / "train-k3"
+    old.mkdir(parents=True)
+    (old / "checkpoint.pt").write_bytes(b"x")
+    runner = paper_suite.Runner(tmp_path / "out", "quick", log=lambda m: None)
+    info = runner._cached("train", "t", "k3", lambda folder: {"overrides": [], "eval": {}})
+    assert info["untimed"] and info["attempts"] == 1
+    assert "an earlier attempt was not timed" in paper_suite._wall_cell(runner.runs[-1])
+    assert paper_suite._finished_trainings(runner.cache) == []  # not an estimate's basis
+
+
+# (last: it adds seed 3 to the quick run's cache and rewrites its stress table)
+def test_plan_and_jobs_take_the_transfer_stress_and_caption_suites(quick, capsys):
+    out, _ = quick  # every suite at seed 0
+    kw = dict(budget="quick", out=out)
+    assert paper_suite.plan_suites(["transfer", "stress", "captions"], seeds=(0,), **kw) == []
+    plan = paper_suite.plan_suites(["stress"], seeds=(0, 3), **kw)
+    assert sorted(run.name.split(" reward=")[0] for run in plan) == ["mappo grid_3x4 seed 3"] * 2
+    assert all(run.suites == ["stress"] for run in plan)
+    assert all(run.command.endswith("--suite stress --seeds 3 --no-write") for run in plan)
+    # the printed plan's last command runs the suite itself (no --from-cache for it)
+    argv = ["--suite", "stress", "--budget", "quick", "--out", str(out), "--seeds", "0", "3"]
+    assert paper_suite.main([*argv, "--plan"]) == 0
+    said = capsys.readouterr().out
+    assert said.rstrip().endswith("--seeds 0 3") and "--from-cache" not in said
+    # --jobs trains them in processes of their own, then the suite here only evaluates
+    assert paper_suite.main([*argv, "--no-write", "--jobs", "2"]) == 0
+    said = capsys.readouterr().out
+    assert "2 training(s) to run" in said and said.count("done: mappo grid_3x4 seed 3") == 2
+    assert paper_suite.plan_suites(["stress"], seeds=(0, 3), **kw) == []
+    rows = json.loads((out / "stress.json").read_text())["rows"]
+    trained = [row for row in rows if row["method"].startswith("MAPPO")]
+    assert trained and all(len(row["runs"]) == 2 for row in trained)
+    assert all("att" in run for row in trained for run in row["runs"])
