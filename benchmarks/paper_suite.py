@@ -885,10 +885,13 @@ def _transfer_arms(r: Runner) -> tuple[Any, dict[str, list[str]]]:
     return tgt, arms
 
 
-def trainings_transfer(r: Runner, seeds: tuple[int, ...]) -> dict[str, list[dict]]:
-    """The transfer suite's trainings on the target scenario: arm -> a run per seed."""
+def trainings_transfer(
+    r: Runner, seeds: tuple[int, ...], arms: dict[str, list[str]] | None = None
+) -> dict[str, list[dict]]:
+    """The transfer suite's trainings on the target scenario: arm -> a run per seed (``arms``:
+    :func:`_transfer_arms`' overrides, looked up when not given)."""
     target = r.scenarios.transfer[1]
-    _, arms = _transfer_arms(r)
+    arms = _transfer_arms(r)[1] if arms is None else arms
     return {
         label: [r.train(target, s, reward, rows=((label,),)) for s in seeds]
         for label, reward in arms.items()
@@ -899,7 +902,7 @@ def suite_transfer(r: Runner, seeds: tuple[int, ...]) -> SuiteResult:
     """Table transfer: the source scenario's scorer on the target scenario."""
     source, target = r.scenarios.transfer
     tgt, arms = _transfer_arms(r)
-    trained = trainings_transfer(r, seeds)
+    trained = trainings_transfer(r, seeds, arms)
     threshold = r.controller("maxpressure", target)["att"]
     agreement = transfer_agreement(tgt, arms, r.budget.transfer_fraction)
     header = [
