@@ -837,6 +837,11 @@ def test_a_resumed_stage_counts_the_wall_time_of_every_attempt(tmp_path):
     assert [x["seconds"] for x in paper_suite._finished_trainings(runner.cache)] == [
         info["seconds"]
     ]
+    # --jobs' line for a finished worker names the time of every attempt
+    run = paper_suite.PlannedRun("t", "k1", "mappo", "grid_3x4", 0, [], estimate=600.0)
+    line = paper_suite._finished_line(run, 6.0, runner.cache)
+    minutes = f"{info['seconds'] / 60:.1f}"
+    assert line == f"done: t: 0.1 min (estimated 10 min), {minutes} min over 2 attempts"
 
 
 def test_a_killed_attempt_leaves_its_time_and_an_untimed_one_is_named(tmp_path):
