@@ -1112,7 +1112,13 @@ def suite_stress(r: Runner, seeds: tuple[int, ...]) -> SuiteResult:
                         _paper_cell(paper),
                     ]
                 )
-                rows.append({"setting": variant, "method": label, "runs": runs, "paper": paper})
+                # the binned series stay in the cache and the figure: the rows (results JSON)
+                # keep each run's metrics and its overall mask activation
+                kept = [
+                    {**{k: v for k, v in run.items() if k != "series"}, "mask_active": m}
+                    for run, m in zip(runs, mask, strict=True)
+                ]
+                rows.append({"setting": variant, "method": label, "runs": kept, "paper": paper})
         figure = r.out / f"stress_{scenario}.png"
         plot_series(panels, figure, f"{scenario}: stress variants ({_n_seeds(seeds)})")
         figures.append(figure)
