@@ -2267,6 +2267,20 @@ def plan_suites(
     return kept
 
 
+def _plan_wall(plan: list[PlannedRun]) -> str:
+    """The plan's wall time one after another, from the estimates it has, saying how many
+    trainings have none (no like run cached): never a bare "0.0 h" for a plan of unknowns."""
+    known = [run.estimate for run in plan if run.estimate is not None]
+    unknown = len(plan) - len(known)
+    if not known:
+        return f"no like run cached to estimate {'its' if unknown == 1 else 'their'} wall time from"
+    return (
+        f"about {sum(known) / 3600:.1f} h of wall time one after another, as estimated from the "
+        "cache's like runs"
+        + (f", plus {unknown} with no like run cached to estimate from" if unknown else "")
+    )
+
+
 def render_plan(plan: list[PlannedRun], assemble: str | list[str]) -> str:
     """:func:`plan_suites`' trainings as a table with their estimated wall times, the total, and
     the commands: each distinct one trains its part alone (several can run at once: they share
@@ -2286,13 +2300,9 @@ def render_plan(plan: list[PlannedRun], assemble: str | list[str]) -> str:
         for run in plan
     ]
     table = _table(["suites", "training", "estimated wall (min)", "like runs cached"], rows)
-    known = [run.estimate for run in plan if run.estimate is not None]
-    unknown = len(plan) - len(known)
     total = (
-        f"{len(plan)} training{'s' if len(plan) != 1 else ''} missing; about "
-        f"{sum(known) / 3600:.1f} h of wall time one after another"
-        + (f", plus {unknown} with no like run cached to estimate from" if unknown else "")
-        + ". Each estimate is the median wall time of the cache's finished runs of the same "
+        f"{len(plan)} training{'s' if len(plan) != 1 else ''} missing; {_plan_wall(plan)}"
+        ". Each estimate is the median wall time of the cache's finished runs of the same "
         "recipe, algorithm, iterations and horizon (and reward, where any), on its scenario "
         "where any ran there, else on the network nearest in size, scaled by the ratio of "
         "signals (rougher), as they ran on this machine; a resumed run counts every attempt "
@@ -2461,11 +2471,7 @@ def _run_with_jobs(args: argparse.Namespace, common: dict) -> int:
     planned = [s for s in suites if s in PLANNABLE]
     if planned:
         plan = plan_suites(planned, **_plan_options(common))
-        known = sum(run.estimate or 0.0 for run in plan)
-        print(
-            f"{len(plan)} training(s) to run, {args.jobs} at a time (about {known / 3600:.1f} h "
-            "of wall time one after another, as estimated from the cache's like runs)"
-        )
+        print(f"{len(plan)} training(s) to run, {args.jobs} at a time ({_plan_wall(plan)})")
         execute_plan(plan, args.jobs, budget=args.budget, out=args.out)
     combinable = [s for s in suites if s in COMBINABLE]
     if combinable:

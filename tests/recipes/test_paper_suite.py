@@ -750,6 +750,19 @@ def test_plan_estimates_from_like_runs_on_the_scenario_else_the_nearest_network_
     assert paper_suite.estimate_wall(planned("a"), [], signals) == (None, 0, False)
 
 
+def test_the_plans_total_wall_time_names_the_trainings_it_cannot_estimate():
+    def run(estimate):
+        return paper_suite.PlannedRun("x", "k", "mappo", "a", 0, [], estimate=estimate)
+
+    wall = paper_suite._plan_wall
+    assert wall([run(1800.0), run(5400.0)]).startswith("about 2.0 h of wall time one after")
+    assert wall([run(3600.0), run(None)]).endswith(
+        ", plus 1 with no like run cached to estimate from"
+    )
+    assert wall([run(None), run(None)]) == "no like run cached to estimate their wall time from"
+    assert "0.0 h" not in wall([run(None)])
+
+
 # ----------------------------------------------------------------------------- --jobs
 def test_jobs_train_the_plan_in_processes_and_give_the_serial_runs_tables(stored, tmp_path, capsys):
     _, _, first = stored  # main + curves at seeds 0 and 1 (no RL baselines), in one process
