@@ -38,6 +38,8 @@ full row) run once. Configs are composed by Hydra (``recipes.config.compose_conf
 same overrides a ``python -m recipes.mappo`` command line takes; each run's overrides are kept
 in its cache folder's ``done.json``, with its wall time summed over every attempt (a killed
 run's rerun counts the killed part too; ``elapsed.json`` keeps it, :class:`AttemptClock`).
+A stage is computed by one process at a time (:class:`StageLock`): a command that asks for a
+training another process is running waits for it and takes its result.
 
 Outputs: ``--out``/<suite>.md and .json, figures as PNG beside them; with ``--budget paper``
 also a dated block per suite in ``benchmarks/RESULTS.md`` (date, machine, commit, budget,
@@ -426,6 +428,47 @@ class AttemptClock:
             self.save()
 
 
+class StageLock:
+    """An exclusive lock on one cached stage, across processes on this machine.
+
+    Held while the stage is computed, as ``<folder>.lock`` beside the stage's folder (an
+    ``flock``, released by the kernel when its process dies, however it dies: a stale lock
+    file locks nothing). A second process asking for the same stage logs that it waits, then
+    finds it finished and takes it from the cache, instead of training into the same folder
+    and adding its own time to the same :class:`AttemptClock`. ``--jobs`` never asks for one
+    stage twice (a plan lists each key once); overlapping commands of ``--plan`` can."""
+
+    def __init__(self, folder: Path, name: str, log: Callable[[str], Any] = print) -> None:
+        self.path = folder.with_name(folder.name + ".lock")
+        self.name = name
+        self.log = log
+        self.waited = False  # whether another process held it when asked for
+        self._handle: Any = None
+
+    def __enter__(self) -> StageLock:
+        import fcntl
+
+        self.path.parent.mkdir(parents=True, exist_ok=True)
+        self._handle = self.path.open("a")
+        try:
+            fcntl.flock(self._handle, fcntl.LOCK_EX | fcntl.LOCK_NB)
+        except BlockingIOError:
+            self.waited = True
+            self.log(f"[wait] {self.name}: another process is computing it ({self.path})")
+            try:
+                fcntl.flock(self._handle, fcntl.LOCK_EX)
+            except BaseException:  # Ctrl-C while waiting: nothing was computed here
+                self._handle.close()
+                raise
+        return self
+
+    def __exit__(self, *exc: object) -> None:
+        import fcntl
+
+        fcntl.flock(self._handle, fcntl.LOCK_UN)
+        self._handle.close()
+
+
 @dataclass
 class Runner:
     """Runs (or takes from the cache) the suite's scorers, trainings and evaluations."""
@@ -489,21 +532,32 @@ class Runner:
 
         stage = Stage(self.cache, kind, key)
         if stage.done:
-            info = stage.info()
-            seconds, attempts = float(info.get("seconds", 0.0)), int(info.get("attempts", 1))
-            untimed = bool(info.get("untimed", False))
-            self.runs.append(RunLog(kind, name, seconds, True, attempts, untimed))
-            return info
+            return self._from_cache(stage, kind, name)
         if self.peek and kind == "train":
             return {"eval": None, "history": None}
-        self.log(f"[{kind}] {name}")
-        stage.dir.mkdir(parents=True, exist_ok=True)
-        with AttemptClock(stage.dir, self.heartbeat) as clock:
-            info = compute(stage.dir)
-        # over every attempt: a rerun that resumed a killed training counts the killed part
-        info.update(seconds=clock.total(), attempts=clock.attempts, untimed=clock.untimed)
-        self.runs.append(RunLog(kind, name, info["seconds"], False, clock.attempts, clock.untimed))
-        return stage.finish(info)
+        # one process at a time per stage: two overlapping commands (e.g. two --plan lines run
+        # at once that share a training) would otherwise both train into the same folder
+        with StageLock(stage.dir, f"{kind} {name}", self.log):
+            if stage.done:  # finished by the process this one waited for
+                return self._from_cache(stage, kind, name)
+            self.log(f"[{kind}] {name}")
+            stage.dir.mkdir(parents=True, exist_ok=True)
+            with AttemptClock(stage.dir, self.heartbeat) as clock:
+                info = compute(stage.dir)
+            # over every attempt: a rerun that resumed a killed training counts the killed part
+            info.update(seconds=clock.total(), attempts=clock.attempts, untimed=clock.untimed)
+            self.runs.append(
+                RunLog(kind, name, info["seconds"], False, clock.attempts, clock.untimed)
+            )
+            return stage.finish(info)
+
+    def _from_cache(self, stage, kind: str, name: str) -> dict:
+        """A finished stage's record, logged as taken from the cache."""
+        info = stage.info()
+        seconds, attempts = float(info.get("seconds", 0.0)), int(info.get("attempts", 1))
+        untimed = bool(info.get("untimed", False))
+        self.runs.append(RunLog(kind, name, seconds, True, attempts, untimed))
+        return info
 
     def scorer(self, scenario: str, options: dict | None = None):
         """The rubric-judge scorer of ``scenario`` (stages 1-3 of the pipeline, cached there)."""
@@ -1879,7 +1933,7 @@ def _checked_options(
     """:func:`run_suites`' options checked (a :class:`SuiteError` names the bad one); returns
     the suites (``all`` expanded). ``from_cache``: only the ``allowed`` suites (default: the
     :data:`COMBINABLE` ones), else an error naming ``flag``."""
-    allowed = COMBINABLE if allowed is None else allowed
+    allowed = COMBINABLE if allowed is None else allowed  # None: also as a caller forwards it
     if "all" in suites:
         suites = list(SUITES)
     bad = [s for s in suites if s not in SUITE_FUNCS]

@@ -857,6 +857,45 @@ def test_a_resumed_stage_counts_the_wall_time_of_every_attempt(tmp_path):
     assert line == f"done: t: 0.1 min (estimated 10 min), {minutes} min over 2 attempts"
 
 
+def test_a_stage_another_process_computes_is_waited_for_and_a_dead_ones_lock_is_not(tmp_path):
+    import subprocess
+    import time
+
+    out = tmp_path / "out"
+
+    def other(key, then):  # a process computing stage train-<key>: sleeps, then ``then``
+        code = (
+            f"import sys, time; sys.path.insert(0, {str(BENCH)!r}); import paper_suite; "
+            f"r = paper_suite.Runner(__import__('pathlib').Path({str(out)!r}), 'quick', "
+            "log=lambda m: None); "
+            f"r._cached('train', 't', {key!r}, lambda folder: (time.sleep(1.5), {then})[1])"
+        )
+        proc = subprocess.Popen([sys.executable, "-c", code])
+        folder, deadline = out / "cache" / f"train-{key}", time.monotonic() + 120
+        while not (folder / paper_suite.ELAPSED_FILE).exists():  # computing, under its lock
+            assert proc.poll() is None and time.monotonic() < deadline
+            time.sleep(0.02)
+        return proc
+
+    def must_not_run(folder):
+        raise AssertionError("computed twice")
+
+    logs: list[str] = []
+    runner = paper_suite.Runner(out, "quick", log=logs.append)
+    proc = other("k1", "{'overrides': [], 'eval': {'att': 1.0}}")
+    info = runner._cached("train", "t", "k1", must_not_run)  # waits, then takes its result
+    assert proc.wait(timeout=60) == 0
+    assert info["eval"] == {"att": 1.0} and info["attempts"] == 1 and runner.runs[-1].cached
+    assert any(m.startswith("[wait] train t: another process is computing it") for m in logs)
+
+    proc = other("k2", "time.sleep(600)")
+    proc.kill()  # SIGKILL: the kernel drops its lock; the folder is left half done
+    proc.wait()
+    logs.clear()
+    info = runner._cached("train", "t", "k2", lambda folder: {"overrides": [], "eval": {}})
+    assert not any(m.startswith("[wait]") for m in logs) and info["attempts"] == 2
+
+
 def test_a_killed_attempt_leaves_its_time_and_an_untimed_one_is_named(tmp_path):
     import signal
     import subprocess
