@@ -958,6 +958,9 @@ def suite_transfer(r: Runner, seeds: tuple[int, ...]) -> SuiteResult:
     tgt, arms = _transfer_arms(r)
     trained = trainings_transfer(r, seeds, arms)
     threshold = r.controller("maxpressure", target)["att"]
+    # the stricter one: what ext-only reaches with the whole budget (mean over seeds), so the
+    # column reads "frames to match ext-only's final ATT" (MaxPressure's is passed early)
+    strict = mean_std([run["eval"].get("att") for run in trained["ext-only"]])[0]
     agreement = transfer_agreement(tgt, arms, r.budget.transfer_fraction)
     header = [
         "method",
@@ -965,17 +968,22 @@ def suite_transfer(r: Runner, seeds: tuple[int, ...]) -> SuiteResult:
         "AQL",
         "AWT (s)",
         "frames to ATT <= threshold",
+        "frames to ext-only's ATT",
         "target AUC / Spearman",
         "paper",
     ]
+
+    def steps(reach: list[int | None]) -> str:
+        reached = [x for x in reach if x is not None]
+        return (
+            f"{_cell(reached, 0)} ({len(reached)}/{len(reach)} seeds)" if reached else "not reached"
+        )
+
     body, rows = [], []
     for label, runs in trained.items():
         v = _rows_mean([run["eval"] for run in runs])
         reach = [frames_to_reach(run["history"], threshold) for run in runs]
-        reached = [x for x in reach if x is not None]
-        steps = (
-            f"{_cell(reached, 0)} ({len(reached)}/{len(reach)} seeds)" if reached else "not reached"
-        )
+        reach_strict = [frames_to_reach(run["history"], strict) for run in runs]
         paper = PAPER_TRANSFER.get(label)
         body.append(
             [
@@ -983,7 +991,8 @@ def suite_transfer(r: Runner, seeds: tuple[int, ...]) -> SuiteResult:
                 _cell(v["att"]),
                 _cell(v["aql"]),
                 _cell(v["awt"]),
-                steps,
+                steps(reach),
+                steps(reach_strict),
                 _agreement_cell(agreement.get(label)),
                 " / ".join(_paper(x) for x in paper) if paper else "",
             ]
@@ -993,6 +1002,7 @@ def suite_transfer(r: Runner, seeds: tuple[int, ...]) -> SuiteResult:
                 "method": label,
                 "runs": [x["eval"] for x in runs],
                 "frames_to": reach,
+                "frames_to_ext_att": reach_strict,
                 "target_agreement": agreement.get(label),
             }
         )
@@ -1000,7 +1010,9 @@ def suite_transfer(r: Runner, seeds: tuple[int, ...]) -> SuiteResult:
         f"Source scorer: {source}; RL on {target}; C2T (1% prefs): the source scorer "
         f"fine-tuned on {r.budget.transfer_fraction:g} of the target's decisive labels; fusion: "
         f"0.5 source + 0.5 target scorer. Threshold: MaxPressure's ATT on {target}, "
-        f"{threshold:.1f} s (evaluated every {r.budget.eval_every} iterations). Target AUC / "
+        f"{threshold:.1f} s (evaluated every {r.budget.eval_every} iterations); ext-only's ATT: "
+        f"its final ATT, the mean over seeds ({strict:.1f} s). Frames: the mean over the seeds "
+        "that reached it. Target AUC / "
         f"Spearman: each arm's scorer on the {target} pairs held out of the target scorer's fit "
         f"and of the fine-tune ({_held_out_size(agreement)} pairs, rubric labels)."
     ]

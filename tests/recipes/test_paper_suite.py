@@ -71,6 +71,10 @@ def test_every_suite_writes_its_tables_and_figures(quick):
     transfer = results["transfer"].tables[-1]
     paper_rows = list(paper_suite.PAPER_TRANSFER)
     assert _column(transfer, 0) == [*paper_rows[:2], "C2T target scorer", *paper_rows[2:]]
+    for column in ("frames to ATT <= threshold", "frames to ext-only's ATT"):
+        for cell in _column(transfer, _header(transfer).index(column)):
+            assert cell == "not reached" or re.fullmatch(r"\d+ \(\d/1 seeds\)", cell), cell
+    assert "ext-only's ATT: its final ATT, the mean over seeds" in results["transfer"].tables[0][0]
     agreement = _column(transfer, _header(transfer).index("target AUC / Spearman"))
     assert agreement[0] == ""  # ext-only has no scorer
     for cell in agreement[1:]:
