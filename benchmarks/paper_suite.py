@@ -1945,7 +1945,7 @@ def _checked_options(
     """:func:`run_suites`' options checked (a :class:`SuiteError` names the bad one); returns
     the suites (``all`` expanded). ``from_cache``: only the ``allowed`` suites (default: the
     :data:`COMBINABLE` ones), else an error naming ``flag``."""
-    allowed = COMBINABLE if allowed is None else allowed  # None: also as a caller forwards it
+    allowed = COMBINABLE if allowed is None else allowed
     if "all" in suites:
         suites = list(SUITES)
     bad = [s for s in suites if s not in SUITE_FUNCS]
