@@ -291,14 +291,11 @@ SCENARIOS = {
 
 def code_digest(parts: tuple[str, ...]) -> str:
     """A hash of the source files (``.py``, ``.yaml``, ``.txt``) under the given folders of the
-    repository: the code revision of the parts a run used."""
-    h = hashlib.sha256()
-    for part in parts:
-        for path in sorted((ROOT / part).rglob("*")):
-            if path.suffix in (".py", ".yaml", ".txt") and "__pycache__" not in path.parts:
-                h.update(str(path.relative_to(ROOT)).encode())
-                h.update(path.read_bytes())
-    return h.hexdigest()[:16]
+    repository: the code revision of the parts a run used (:func:`recipes.pipeline.source_digest`,
+    which the pipeline's scorer stages also key on)."""
+    from recipes.pipeline import source_digest
+
+    return source_digest(parts)
 
 
 def _short(override: str) -> str:

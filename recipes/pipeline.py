@@ -13,8 +13,9 @@
 
 It prints the comparison table, writes ``results.json`` and ``curves.png`` (eval ATT and TTC P10
 versus frames for both rewards) into the output folder and says where they went. Every stage is
-cached under ``<out>/cache/`` by a hash of its inputs (and of the stages before it), so a rerun
-skips work already done, and a killed run resumes at the stage it was in.
+cached under ``<out>/cache/`` by a hash of its inputs (and of the stages before it), the source
+of the code that runs them included (:func:`source_digest`), so a rerun skips work already done,
+a killed run resumes at the stage it was in, and a stage built by other code is never reused.
 """
 
 from __future__ import annotations
@@ -71,6 +72,34 @@ class PipelineError(C2TError, ValueError):
 def _digest(*parts: Any) -> str:
     blob = json.dumps(parts, sort_keys=True, default=str).encode()
     return hashlib.sha256(blob).hexdigest()[:16]
+
+
+#: The folders whose source a stage's key includes (:func:`source_digest`).
+SOURCE_PARTS = ("c2t_env", "c2t_reward", "recipes", "conf")
+
+
+def source_digest(parts: tuple[str, ...] = SOURCE_PARTS) -> str:
+    """A hash of the source files (``.py``, ``.yaml``, ``.txt``) of the given folders as this
+    process runs them (the packages' own folders, ``conf`` beside ``recipes``): the code
+    revision of a cached stage. The package version alone stays the same across commits, so a
+    scorer collected and fitted by older code was reused under the same key (on 2026-12-24 a
+    fresh machine's C2T trainings differed from the stored ones at one code revision, while its
+    ext trainings matched to the bit); with this in the keys a code change re-derives them."""
+    import importlib
+
+    h = hashlib.sha256()
+    for part in parts:
+        if part == "conf":
+            from recipes.config import CONF
+
+            folder = CONF
+        else:
+            folder = Path(importlib.import_module(part).__file__).resolve().parent
+        for path in sorted(folder.rglob("*")):
+            if path.suffix in (".py", ".yaml", ".txt") and "__pycache__" not in path.parts:
+                h.update((part + "/" + path.relative_to(folder).as_posix()).encode())
+                h.update(path.read_bytes())
+    return h.hexdigest()[:16]
 
 
 class Stage:
@@ -162,6 +191,7 @@ def scorer_stages(
     cache = out / "cache"
     cache.mkdir(parents=True, exist_ok=True)
     version = c2t_version()
+    source = source_digest()  # labels and scorer keys chain from the collect key
     timings: dict[str, float] = {}
     computed: list[str] = []
 
@@ -169,7 +199,7 @@ def scorer_stages(
     st_collect = Stage(
         cache,
         "collect",
-        _digest("collect", scenario, asdict(budget), seed, version, RECORD_INSTANT),
+        _digest("collect", scenario, asdict(budget), seed, version, RECORD_INSTANT, source),
     )
     if not st_collect.done:
         computed.append("collect")
@@ -353,7 +383,13 @@ def run_pipeline(
         st_train = Stage(
             cache,
             f"train_{reward}",
-            _digest(key_cfg, key_reward, stages.scorer_key if reward == "c2t" else None, version),
+            _digest(
+                key_cfg,
+                key_reward,
+                stages.scorer_key if reward == "c2t" else None,
+                version,
+                source_digest(),
+            ),
         )
         if not st_train.done:
             from recipes.mappo import train
@@ -382,7 +418,7 @@ def run_pipeline(
 
     # 5. baselines ---------------------------------------------------------------------------
     cfg = compose_config([*common, "reward=ext"])
-    st_base = Stage(cache, "baselines", _digest(common, version))
+    st_base = Stage(cache, "baselines", _digest(common, version, source_digest()))
     if not st_base.done:
         t = time.perf_counter()
         st_base.start()

@@ -25,9 +25,9 @@ def pipeline_run(tmp_path_factory):
 
 @pytest.fixture(scope="module")
 def scorer(pipeline_run) -> Path:
-    """The scorer the tiny pipeline fitted."""
+    """The scorer the tiny pipeline fitted (not one another test fits beside it)."""
     out, _, _ = pipeline_run
-    return next((out / "cache").glob("scorer-*/scorer.pt"))
+    return scorer_stages(out, budget="tiny", progress=False, log=lambda _: None).scorer_path
 
 
 def test_pipeline_outputs(pipeline_run):
@@ -67,6 +67,44 @@ def test_scorer_stages_say_which_stages_they_computed(pipeline_run, tmp_path):
     assert fresh.computed == ("collect", "label", "scorer")
 
 
+def test_other_code_collects_labels_and_fits_afresh(pipeline_run, tmp_path, monkeypatch):
+    """A stage's key includes the source of the code that ran it: a cache filled by other code
+    (the same package version) is not reused, and the pipeline's trainings rerun too."""
+    import shutil
+
+    import recipes.pipeline as pipeline
+
+    out = tmp_path / "copy"
+    shutil.copytree(pipeline_run[0], out)
+    quiet = {"budget": "tiny", "progress": False, "log": lambda _: None}
+    before = scorer_stages(out, **quiet)
+    assert before.computed == ()
+    monkeypatch.setattr(pipeline, "source_digest", lambda parts=pipeline.SOURCE_PARTS: "other")
+    other = scorer_stages(out, **quiet)
+    assert other.computed == ("collect", "label", "scorer")
+    assert other.scorer_key != before.scorer_key
+    logs: list[str] = []
+    run_pipeline(out, budget="tiny", progress=False, log=logs.append)
+    assert sum("cached" in line for line in logs) == 3  # stages 1-3 just made; both trainings ran
+    assert not any("train" in line and "cached" in line for line in logs)
+
+
+def test_the_source_digest_follows_the_files(tmp_path, monkeypatch):
+    from recipes.pipeline import SOURCE_PARTS, source_digest
+
+    package = tmp_path / "c2t_digest_probe"
+    package.mkdir()
+    (package / "__init__.py").write_text("X = 1\n")
+    monkeypatch.syspath_prepend(str(tmp_path))
+    first = source_digest(("c2t_digest_probe",))
+    assert source_digest(("c2t_digest_probe",)) == first
+    (package / "notes.md").write_text("not source")  # only .py, .yaml and .txt count
+    assert source_digest(("c2t_digest_probe",)) == first
+    (package / "__init__.py").write_text("X = 2\n")
+    assert source_digest(("c2t_digest_probe",)) != first
+    assert source_digest(SOURCE_PARTS) != source_digest(("c2t_env",))
+
+
 def test_judge_options_label_and_fit_afresh(pipeline_run, capsys):
     out, _, _ = pipeline_run
     quiet = {"budget": "tiny", "progress": False, "log": lambda _: None}
@@ -100,9 +138,9 @@ def test_reward_diagnostics_on_the_pipelines_files(pipeline_run, tmp_path):
 
     out, results, _ = pipeline_run
     cache = out / "cache"
-    buffer = next(cache.glob("collect-*/buffer.npz"))
-    labels = next(cache.glob("label-*/labels.npz"))
-    scorer = next(cache.glob("scorer-*/scorer.pt"))
+    # the default run's stages (other tests add label and scorer folders beside them)
+    default = scorer_stages(out, budget="tiny", progress=False, log=lambda _: None)
+    buffer, labels, scorer = default.buffer_path, default.labels_path, default.scorer_path
     ckpts = [next(cache.glob(f"train_{r}-*/checkpoint.pt")) for r in ("ext", "c2t")]
     path = tmp_path / "diag.json"
     argv = ["--buffer", str(buffer), "--labels", str(labels), "--scorer", str(scorer)]
