@@ -81,10 +81,9 @@ SOURCE_PARTS = ("c2t_env", "c2t_reward", "recipes", "conf")
 def source_digest(parts: tuple[str, ...] = SOURCE_PARTS) -> str:
     """A hash of the source files (``.py``, ``.yaml``, ``.txt``) of the given folders as this
     process runs them (the packages' own folders, ``conf`` beside ``recipes``): the code
-    revision of a cached stage. The package version alone stays the same across commits, so a
-    scorer collected and fitted by older code was reused under the same key (on 2026-12-24 a
-    fresh machine's C2T trainings differed from the stored ones at one code revision, while its
-    ext trainings matched to the bit); with this in the keys a code change re-derives them."""
+    revision of a cached stage. The package version alone stays the same across commits, so
+    without this a cache filled by older code (records, labels, a scorer, a training) would be
+    reused under the same key; with it a code change re-derives them."""
     import importlib
 
     h = hashlib.sha256()
