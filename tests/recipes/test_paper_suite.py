@@ -898,6 +898,9 @@ def test_a_stage_another_process_computes_is_waited_for_and_a_dead_ones_lock_is_
     logs.clear()
     info = runner._cached("train", "t", "k2", lambda folder: {"overrides": [], "eval": {}})
     assert not any(m.startswith("[wait]") for m in logs) and info["attempts"] == 2
+    # the lock files are hidden: a listing of the cache's stages does not take them for one
+    assert sorted(p.name for p in runner.cache.glob("train-*")) == ["train-k1", "train-k2"]
+    assert (runner.cache / ".train-k1.lock").exists()
 
 
 def test_a_killed_attempt_leaves_its_time_and_an_untimed_one_is_named(tmp_path):
