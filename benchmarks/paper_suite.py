@@ -430,10 +430,11 @@ class StageLock:
 
     Held while the stage is computed, as ``.<folder>.lock`` beside the stage's folder (hidden:
     no ``train-*`` listing of the cache takes it for a stage), an ``flock`` that the kernel
-    releases when its process dies, however it dies: a stale lock file locks nothing. A second process asking for the same stage logs that it waits, then
-    finds it finished and takes it from the cache, instead of training into the same folder
-    and adding its own time to the same :class:`AttemptClock`. ``--jobs`` never asks for one
-    stage twice (a plan lists each key once); overlapping commands of ``--plan`` can."""
+    releases when its process dies, however it dies: a stale lock file locks nothing. A second
+    process asking for the same stage logs that it waits, then finds it finished and takes it
+    from the cache, instead of training into the same folder and adding its own time to the
+    same :class:`AttemptClock`. ``--jobs`` never asks for one stage twice (a plan lists each
+    key once); overlapping commands of ``--plan`` can."""
 
     def __init__(self, folder: Path, name: str, log: Callable[[str], Any] = print) -> None:
         self.path = folder.with_name(f".{folder.name}.lock")
