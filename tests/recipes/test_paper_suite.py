@@ -872,7 +872,7 @@ def test_a_stage_another_process_computes_is_waited_for_and_a_dead_ones_lock_is_
             f"import sys, time; sys.path.insert(0, {str(BENCH)!r}); import paper_suite; "
             f"r = paper_suite.Runner(__import__('pathlib').Path({str(out)!r}), 'quick', "
             "log=lambda m: None); "
-            f"r._cached('train', 't', {key!r}, lambda folder: (time.sleep(1.5), {then})[1])"
+            f"r._cached('train', 't', {key!r}, lambda folder: (time.sleep(3.0), {then})[1])"
         )
         proc = subprocess.Popen([sys.executable, "-c", code])
         folder, deadline = out / "cache" / f"train-{key}", time.monotonic() + 120
