@@ -289,15 +289,6 @@ SCENARIOS = {
 }
 
 
-def code_digest(parts: tuple[str, ...]) -> str:
-    """A hash of the source files (``.py``, ``.yaml``, ``.txt``) under the given folders of the
-    repository: the code revision of the parts a run used (:func:`recipes.pipeline.source_digest`,
-    which the pipeline's scorer stages also key on)."""
-    from recipes.pipeline import source_digest
-
-    return source_digest(parts)
-
-
 def _short(override: str) -> str:
     """``reward.scorer=<cache>/scorer-<key>/scorer.pt`` shown as its stage key (and a list of
     scorers as their keys)."""
@@ -440,7 +431,6 @@ class StageLock:
         self.path = folder.with_name(f".{folder.name}.lock")
         self.name = name
         self.log = log
-        self.waited = False  # whether another process held it when asked for
         self._handle: Any = None
 
     def __enter__(self) -> StageLock:
@@ -451,7 +441,6 @@ class StageLock:
         try:
             fcntl.flock(self._handle, fcntl.LOCK_EX | fcntl.LOCK_NB)
         except BlockingIOError:
-            self.waited = True
             self.log(f"[wait] {self.name}: another process is computing it ({self.path})")
             try:
                 fcntl.flock(self._handle, fcntl.LOCK_EX)
@@ -502,8 +491,11 @@ class Runner:
             self.scenarios = replace(self.scenarios, ablation=self.ablation_scenario)
         self.cache = self.out / "cache"
         self.cache.mkdir(parents=True, exist_ok=True)
-        self.code_env = code_digest(("c2t_env",))
-        self.code_all = code_digest(("c2t_env", "c2t_reward", "recipes", "conf"))
+        from recipes.pipeline import SOURCE_PARTS, source_digest
+
+        # the code revision of the parts a run used (the pipeline's stages key on it too)
+        self.code_env = source_digest(("c2t_env",))
+        self.code_all = source_digest(SOURCE_PARTS)
         self._policies: dict[str, Any] = {}
 
     def wants(self, method: str) -> bool:

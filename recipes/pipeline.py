@@ -341,6 +341,7 @@ def run_pipeline(
     out = Path(out_dir).resolve()
     cache = out / "cache"
     version = c2t_version()
+    source = source_digest()  # the trainings' and baselines' keys include it
     t0 = time.perf_counter()
     stages = scorer_stages(
         out,
@@ -387,7 +388,7 @@ def run_pipeline(
                 key_reward,
                 stages.scorer_key if reward == "c2t" else None,
                 version,
-                source_digest(),
+                source,
             ),
         )
         if not st_train.done:
@@ -417,7 +418,7 @@ def run_pipeline(
 
     # 5. baselines ---------------------------------------------------------------------------
     cfg = compose_config([*common, "reward=ext"])
-    st_base = Stage(cache, "baselines", _digest(common, version, source_digest()))
+    st_base = Stage(cache, "baselines", _digest(common, version, source))
     if not st_base.done:
         t = time.perf_counter()
         st_base.start()
