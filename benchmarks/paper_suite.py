@@ -64,7 +64,10 @@ e.g. ``--suite main --main-scenarios jinan_1 --seeds 0``). Runs found in the cac
 before anything trains; a run that differs stops it, naming the row, seed and metric (this code
 no longer reproduces the stored runs). The stored rows this run does not make (another
 scenario, a method left out) are kept, and this run's rows the stored run lacks are added: each
-row keeps its own seeds (the main and scale tables' ``seeds`` column).
+row keeps its own seeds (the main and scale tables' ``seeds`` column). ``--replace-stored
+'MAPPO c2t'`` replaces the stored rows of those methods on this run's scenarios by this run's,
+uncompared, where this machine does not reproduce them (the rest is still checked; the results
+name the rows replaced).
 
 ``--methods 'Advanced-CoLight' 'MAPPO c2t'`` trains only those methods of the main and scale
 suites (the controllers always run); ``--from-cache`` trains nothing, and the main, scale, curves
@@ -1564,6 +1567,24 @@ class StoredRun:
             raise SuiteError(f"--combine-with: {path} lacks the 'seeds' and 'rows' lists")
         return cls(path, data)
 
+    def without(
+        self, suite: str, methods: tuple[str, ...], scenarios: tuple[str, ...]
+    ) -> StoredRun:
+        """This stored run less its rows of ``methods`` (:attr:`Combinable.method`) on
+        ``scenarios`` (a row with no scenario, as the ablation's, is on every one): the rows that
+        this run's own replace (``--replace-stored``), neither compared nor kept. The labels of
+        the rows dropped are in the data's ``replaced`` list."""
+        how = COMBINABLE[suite]
+
+        def dropped(row: dict) -> bool:
+            where = row.get("scenario")
+            return how.method(row) in methods and (where is None or where in scenarios)
+
+        rows = self.data["rows"]
+        gone = [how.label(row) for row in rows if dropped(row)]
+        data = {**self.data, "rows": [r for r in rows if not dropped(r)], "replaced": gone}
+        return StoredRun(self.path, data)
+
     @property
     def seeds(self) -> tuple[int, ...]:
         """The stored run's training seeds."""
@@ -1626,6 +1647,14 @@ class StoredRun:
         stored runs. Returns the rows (each trained one with its ``seeds``), the union of the
         seeds and what was combined (for the results' metadata)."""
         how = COMBINABLE[suite]
+        replaced = list(self.data.get("replaced", ()))
+        lost = sorted(set(replaced) - {how.label(row) for row in rows})
+        if lost:
+            raise SuiteError(
+                f"--replace-stored: this run has no {', '.join(lost)} row (none of its "
+                f"trainings is in the cache or ran here), so the stored one would be lost; "
+                f"train it first, or leave its method out of --replace-stored"
+            )
         checked = self.check(suite, rows, seeds)
         checked["trained"] |= reproduced
         if not checked["trained"]:
@@ -1659,7 +1688,8 @@ class StoredRun:
             "code": self.data.get("code"),
             "seeds": list(self.seeds),
             "runs_checked": {k: len(v) for k, v in checked.items()},
-            "rows_added": added,
+            "rows_added": [label for label in added if label not in replaced],
+            **({"rows_replaced": replaced} if replaced else {}),
         }
         return out, shown, info
 
@@ -2029,6 +2059,42 @@ def _suite_runner(
     return suites, runner
 
 
+#: The labels ``--replace-stored`` takes: the trained rows' methods (:attr:`Combinable.method`).
+REPLACEABLE = tuple(dict.fromkeys((*MAIN_METHODS, *SCALE_METHODS, "MAPPO ext", *ABLATIONS)))
+
+
+def _stored_runs(
+    where: Path, runner: Runner, suites: list[str], replace_stored: tuple[str, ...] | None
+) -> dict[str, StoredRun]:
+    """Each of ``suites``' stored run in ``where`` (:meth:`StoredRun.find`), less the rows
+    that ``replace_stored`` names on this run's scenarios (:meth:`StoredRun.without`); refused
+    where a label is unknown or drops no stored row of any of them."""
+    found = {name: StoredRun.find(where, runner.key(name), runner, name) for name in suites}
+    if not replace_stored:
+        return found
+    unknown = [m for m in replace_stored if m not in REPLACEABLE]
+    if unknown:
+        raise SuiteError(
+            f"--replace-stored: unknown {', '.join(unknown)}; expected any of "
+            f"{', '.join(REPLACEABLE)} (a trained row's method or ablation arm)"
+        )
+    hit: set[str] = set()
+    for name in suites:
+        scenarios = _scenario_names(getattr(runner.scenarios, SUITE_SCENARIOS[name]))
+        before = found[name].data["rows"]
+        found[name] = found[name].without(name, tuple(replace_stored), scenarios)
+        kept = {id(row) for row in found[name].data["rows"]}
+        hit |= {COMBINABLE[name].method(row) for row in before if id(row) not in kept}
+    idle = [m for m in replace_stored if m not in hit]
+    if idle:
+        raise SuiteError(
+            f"--replace-stored: the stored {', '.join(suites)} run{'s' if len(suites) > 1 else ''}"
+            f" in {where} hold{'' if len(suites) > 1 else 's'} no {', '.join(idle)} row on this "
+            "run's scenarios, so there is nothing for it to replace"
+        )
+    return found
+
+
 def run_suites(
     suites: list[str],
     *,
@@ -2044,6 +2110,7 @@ def run_suites(
     combine_with: str | Path | None = None,
     methods: tuple[str, ...] | None = None,
     from_cache: bool = False,
+    replace_stored: tuple[str, ...] | None = None,
     log=print,
 ) -> dict[str, SuiteResult]:
     """Run the named suites (``all`` for every one) and write their tables; returns them.
@@ -2052,7 +2119,10 @@ def run_suites(
     ``methods`` (labels of :data:`MAIN_METHODS` and :data:`SCALE_METHODS`) limits the main and
     scale suites' trainings to those methods; ``from_cache`` trains nothing: the tables hold
     the trainings the cache has (the scorers, controllers and zero-shot evaluations
-    still run where not cached)."""
+    still run where not cached). ``replace_stored`` (method labels, with ``combine_with``):
+    the stored rows of those methods on this run's scenarios are replaced by this run's, not
+    compared with them (:meth:`StoredRun.without`), for runs that this machine does not
+    reproduce; the results name the rows replaced."""
     suites, runner = _suite_runner(
         suites,
         budget,
@@ -2070,14 +2140,17 @@ def run_suites(
     out = runner.out
     seeds = tuple(seeds) if seeds else runner.budget.seeds
     stored, reproduced = {}, {}
+    if replace_stored and combine_with is None:
+        raise SuiteError("--replace-stored replaces rows of a stored run: add --combine-with")
     if combine_with is not None:  # every stored run is found and checked before anything trains
         where = Path(combine_with)
         if not where.exists():
             raise SuiteError(f"--combine-with: {where} does not exist")
         # the stored seeds' runs of every method that the cache holds
         peek = replace(runner, peek=True, methods=None, runs=[])
+        found_all = _stored_runs(where, runner, suites, replace_stored)
         for name in suites:
-            found_in = stored[name] = StoredRun.find(where, runner.key(name), runner, name)
+            found_in = stored[name] = found_all[name]
             how = COMBINABLE[name]
             found = how.rows(peek, found_in.seeds)
             reproduced[name] = found_in.check(name, found, found_in.seeds)["trained"]
@@ -2130,6 +2203,11 @@ def run_suites(
                 f"{f' and {n_free} controller run' if n_free else ''}"
                 f"{'s' if n_free > 1 else ''} came out identical here"
             )
+            if combined.get("rows_replaced"):
+                stored_note += (
+                    f"; its {', '.join(combined['rows_replaced'])} rows replaced by this run's "
+                    "(--replace-stored)"
+                )
         timing = _table(
             ["run", "kind", "wall (s)", "from the cache"],
             [[x.name, x.kind, _wall_cell(x), "yes" if x.cached else "no"] for x in runs],
@@ -2249,12 +2327,14 @@ def plan_suites(
     ablation_scenario: str | None = None,
     methods: tuple[str, ...] | None = None,
     combine_with: str | Path | None = None,
+    replace_stored: tuple[str, ...] | None = None,
 ) -> list[PlannedRun]:
     """The trainings that :func:`run_suites` with these options would run, because ``out``'s
     cache lacks them; trains nothing (a scorer or controller run the cache lacks is computed:
     a training's key names its scorer). With ``combine_with`` (as :func:`run_suites` takes it),
     a training whose rows and seed the stored run holds is not needed (the stored run is checked
-    against this code when the tables are written, not here). Each comes with the suites that
+    against this code when the tables are written, not here), unless ``replace_stored`` names
+    its method (this run's rows replace those). Each comes with the suites that
     need it, a ``paper_suite.py`` command line that trains it in a process of its own
     (``--no-write``; the main and scale suites' by method, scenario and seed, the others' by
     suite and seed, with what else of that seed the cache lacks) and its wall time estimated
@@ -2282,8 +2362,9 @@ def plan_suites(
         where = Path(combine_with)
         if not where.exists():
             raise SuiteError(f"--combine-with: {where} does not exist")
-        for name in (s for s in suites if s in COMBINABLE):
-            stored, how = StoredRun.find(where, runner.key(name), runner, name), COMBINABLE[name]
+        combinable = [s for s in suites if s in COMBINABLE]
+        for name, stored in _stored_runs(where, runner, combinable, replace_stored).items():
+            how = COMBINABLE[name]
             for row in stored.data["rows"]:
                 if not how.seed_free(row):
                     held.update((name, how.name(row), seed) for seed in stored.row_seeds(row))
@@ -2534,7 +2615,7 @@ def _run_with_jobs(args: argparse.Namespace, common: dict) -> int:
         run_suites(combinable, from_cache=True, **common)
     others = [s for s in suites if s not in COMBINABLE]
     if others:
-        run_suites(others, **{**common, "combine_with": None})
+        run_suites(others, **{**common, "combine_with": None, "replace_stored": None})
     return 0
 
 
@@ -2566,6 +2647,7 @@ def _print_plan(args: argparse.Namespace, common: dict) -> int:
         out += ["--no-rl-baselines"] if args.no_rl_baselines else []
         if stored:
             out += ["--combine-with", args.combine_with] if args.combine_with else []
+            out += ["--replace-stored", *args.replace_stored] if args.replace_stored else []
             out += ["--from-cache"]
         return out
 
@@ -2623,6 +2705,16 @@ def main(argv: list[str] | None = None) -> int:
         "--out or a results JSON; refused unless it has the same budget, every controller "
         "comes out identical here and so does at least one of its trainings (a seed also in "
         "--seeds, or one that --out's cache holds at this code)",
+    )
+    parser.add_argument(
+        "--replace-stored",
+        nargs="+",
+        metavar="METHOD",
+        help="with --combine-with: the stored rows of these methods (or ablation arms) on this "
+        "run's scenarios are replaced by this run's instead of compared with them, for stored "
+        "runs that this machine does not reproduce (the results JSON's combined_with lists the "
+        "rows replaced, the tables' caption says so); every other stored training and "
+        "controller is still checked",
     )
     parser.add_argument(
         "--methods",
@@ -2684,6 +2776,7 @@ def main(argv: list[str] | None = None) -> int:
         ablation_scenario=args.ablation_scenario,
         combine_with=args.combine_with,
         methods=tuple(args.methods) if args.methods else None,
+        replace_stored=tuple(args.replace_stored) if args.replace_stored else None,
     )
     from c2t_env.errors import DatasetNotFoundError
 

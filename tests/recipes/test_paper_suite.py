@@ -394,6 +394,49 @@ def test_a_stored_run_this_code_does_not_reproduce_is_refused(stored, tmp_path):
         assert str(path) in str(err.value) and "does not reproduce" in str(err.value)
 
 
+def test_replace_stored_puts_this_runs_rows_in_place_of_the_stored_ones(stored, tmp_path):
+    """A stored run whose MAPPO c2t runs this code does not reproduce (another machine's):
+    refused as it is; with ``replace_stored`` its c2t rows give way to this run's, uncompared,
+    while its MAPPO ext runs and the controllers are still checked."""
+    out, store, first = stored
+    results = tmp_path / "results"
+    shutil.copytree(store, results)
+    for index in (0, 1):
+        _tamper(results, "main", "MAPPO c2t", index, "att", 1.01)
+    kw = dict(
+        budget="quick",
+        out=out,
+        seeds=(0, 1),
+        write=False,
+        rl_baselines=False,
+        combine_with=results,
+        from_cache=True,
+        log=lambda m: None,
+    )
+    with pytest.raises(paper_suite.SuiteError, match=re.escape("MAPPO c2t seed 0: att")):
+        paper_suite.run_suites(["main"], **kw)
+    again = paper_suite.run_suites(["main"], replace_stored=("MAPPO c2t",), **kw)
+    assert again["main"].tables == first["main"].tables  # this cache's c2t runs, not the store's
+    saved = json.loads((out / "main.json").read_text())["combined_with"]
+    assert saved["rows_replaced"] == ["grid_3x4 MAPPO c2t"] and saved["rows_added"] == []
+    assert saved["runs_checked"] == {"seed-free": len(paper_suite.CONTROLLERS), "trained": 2}
+    assert "MAPPO c2t rows replaced by this run's" in (out / "main.md").read_text()
+    _tamper(results, "main", "MAPPO ext", 1, "att", 1.01)  # the other rows are still checked
+    with pytest.raises(paper_suite.SuiteError, match=re.escape("MAPPO ext seed 1: att")):
+        paper_suite.run_suites(["main"], replace_stored=("MAPPO c2t",), **kw)
+    for bad, message in (
+        (dict(replace_stored=("MAPPO x",)), "--replace-stored: unknown MAPPO x"),
+        (dict(replace_stored=("CoLight",)), "no CoLight row on this run's scenarios"),
+        (dict(replace_stored=("MAPPO c2t",), combine_with=None), "add --combine-with"),
+        (  # this run makes no c2t row, so the stored one would be lost
+            dict(replace_stored=("MAPPO c2t",), methods=("MAPPO ext",), combine_with=store),
+            "this run has no grid_3x4 MAPPO c2t row",
+        ),
+    ):
+        with pytest.raises(paper_suite.SuiteError, match=re.escape(message)):
+            paper_suite.run_suites(["main"], **{**kw, **bad})
+
+
 def test_a_stored_run_that_cannot_combine_is_refused_before_anything_runs(stored, tmp_path):
     out, store, _ = stored
     fresh = tmp_path / "fresh"  # its scorer and controllers cached, no training
@@ -661,6 +704,11 @@ def test_plan_leaves_out_what_a_stored_run_holds(stored, planned):
     # a seed the stored run lacks is still needed
     more = paper_suite.plan_suites(["main"], combine_with=store, **{**kw, "seeds": (0, 1, 2)})
     assert sorted(run.seed for run in more) == [2, 2]
+    # the rows --replace-stored names are this run's to train: c2t at seed 1 (0 is cached)
+    swap = paper_suite.plan_suites(
+        ["main", "curves"], combine_with=store, replace_stored=("MAPPO c2t",), **kw
+    )
+    assert [(run.seed, " reward=c2t " in run.name) for run in swap] == [(1, True)]
 
 
 def test_plan_options_are_checked(tmp_path, capsys):
