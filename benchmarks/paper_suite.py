@@ -459,6 +459,44 @@ class StageLock:
         self._handle.close()
 
 
+def scorer_digest(path: str | Path) -> str:
+    """A digest of what a saved scorer (``Scorer.save``'s file) computes with: its weights,
+    tokenizer, numeric standardisation, config and caption variant, not its metrics or package
+    version. Equal digests mean equal scorers to the bit; the results keep them (the
+    ``scorers`` field), so that a C2T training that another machine does not reproduce can be
+    traced to its scorer or cleared of it."""
+    import numpy as np
+    import torch
+
+    h = hashlib.sha256()
+
+    def feed(value: Any) -> None:
+        if isinstance(value, torch.Tensor):
+            t = value.detach().cpu().contiguous()
+            h.update(f"T{t.dtype}{tuple(t.shape)}".encode())
+            h.update(t.view(torch.uint8).numpy().tobytes() if t.numel() else b"")
+        elif isinstance(value, np.ndarray):
+            h.update(f"A{value.dtype}{value.shape}".encode())
+            h.update(np.ascontiguousarray(value).tobytes())
+        elif isinstance(value, dict):
+            h.update(b"{")
+            for key in sorted(value, key=str):
+                h.update(repr(key).encode())
+                feed(value[key])
+            h.update(b"}")
+        elif isinstance(value, (list, tuple)):
+            h.update(b"[")
+            for item in value:
+                feed(item)
+            h.update(b"]")
+        else:
+            h.update(repr(value).encode())
+
+    state = torch.load(Path(path), map_location="cpu", weights_only=True)
+    feed({k: v for k, v in state.items() if k not in ("metrics", "c2t_version")})
+    return h.hexdigest()[:16]
+
+
 @dataclass
 class Runner:
     """Runs (or takes from the cache) the suite's scorers, trainings and evaluations."""
@@ -482,6 +520,17 @@ class Runner:
     missing: list[PlannedRun] = field(default_factory=list)
     # how often (s) a stage being computed saves its wall time so far (:class:`AttemptClock`)
     heartbeat: float = 30.0
+    # the scorers asked for: folder name -> :func:`scorer_digest` (the results' ``scorers``),
+    # and each ask's folder in order (a suite's are those asked for while it ran)
+    scorers: dict[str, str] = field(default_factory=dict)
+    scorer_uses: list[str] = field(default_factory=list)
+
+    def _used_scorer(self, path: str | Path) -> None:
+        """Note that the scorer file ``path`` was asked for (digested the first time)."""
+        folder = Path(path).parent.name
+        if folder not in self.scorers:
+            self.scorers[folder] = scorer_digest(path)
+        self.scorer_uses.append(folder)
 
     def __post_init__(self) -> None:
         self.budget = BUDGETS[self.budget_name]
@@ -570,6 +619,7 @@ class Runner:
         # "from the cache" when this call computed none of them
         cached = not stages.computed
         self.runs.append(RunLog("scorer", label, sum(stages.timings.values()), cached))
+        self._used_scorer(stages.scorer_path)
         return stages
 
     def _train_overrides(
@@ -1121,6 +1171,7 @@ def _fine_tuned(r: Runner, src, tgt) -> list[str]:
         return {"path": str(folder / "scorer.pt"), "metrics": result.metrics}
 
     info = r._cached("scorer", f"fine-tune on {fraction:g} of the target's labels", key, compute)
+    r._used_scorer(info["path"])
     return ["reward=c2t", f"reward.scorer={info['path']}"]
 
 
@@ -2165,7 +2216,7 @@ def run_suites(
     results = {}
     for name in suites:
         t0 = time.perf_counter()
-        first = len(runner.runs)
+        first, first_scorer = len(runner.runs), len(runner.scorer_uses)
         shown_seeds, combined = seeds, {}
         if from_cache:  # the trainings the cache lacks are left out, and their seeds
             how = COMBINABLE[name]
@@ -2190,6 +2241,8 @@ def run_suites(
             seeds=list(shown_seeds),
             wall_seconds=round(wall, 1),
             code=runner.code_all,
+            # what each of this run's scorers computes with (scorer_digest), by its folder
+            scorers={f: runner.scorers[f] for f in runner.scorer_uses[first_scorer:]},
             **({"combined_with": combined} if combined else {}),
         )
         stored_note = ""

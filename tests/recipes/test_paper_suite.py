@@ -162,6 +162,38 @@ def test_transfer_finetune_scores_on_the_suites_held_out_pairs(quick):
         assert row["from scratch"] != row["zero-shot"]  # a different scorer, scored alike
 
 
+def test_the_results_keep_a_digest_of_each_scorer_used(quick, tmp_path):
+    """Each suite's results name the scorers its runs used, each with :func:`scorer_digest`:
+    the same for a copy of the file re-saved elsewhere, another for one weight changed."""
+    import torch
+
+    out, _ = quick
+    data = json.loads((out / "main.json").read_text())
+    named = {
+        part.split()[0]
+        for run in data["runs"]
+        if run["kind"] == "scorer"
+        for part in run["name"].split("(")[1:]
+        if part.startswith("scorer-")
+    }
+    assert named and set(data["scorers"]) == {n.rstrip(")") for n in named}
+    transfer = json.loads((out / "transfer.json").read_text())["scorers"]
+    assert len(transfer) >= 3  # source, target and the fine-tune (fusion reuses them)
+    folder = next(iter(data["scorers"]))
+    path = next((out / "pipeline").rglob(f"{folder}/scorer.pt"))
+    assert paper_suite.scorer_digest(path) == data["scorers"][folder]
+    state = torch.load(path, map_location="cpu", weights_only=True)
+    state["metrics"] = {"val_auc": 0.0}  # neither the metrics nor the version count
+    state["c2t_version"] = "9.9"
+    torch.save(state, tmp_path / "copy.pt")
+    assert paper_suite.scorer_digest(tmp_path / "copy.pt") == data["scorers"][folder]
+    name = next(iter(state["state_dict"]))
+    state["state_dict"][name] = state["state_dict"][name].clone()
+    state["state_dict"][name].view(-1)[0] += 1e-6
+    torch.save(state, tmp_path / "changed.pt")
+    assert paper_suite.scorer_digest(tmp_path / "changed.pt") != data["scorers"][folder]
+
+
 def test_a_rerun_takes_every_run_from_the_cache(quick):
     out, first = quick
     again = paper_suite.run_suites(  # with progress bars: they do not define a run
