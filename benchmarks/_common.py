@@ -15,15 +15,30 @@ from typing import Any
 HERE = Path(__file__).resolve().parent
 
 
+def cpu_model() -> str:
+    """The CPU's model name (``/proc/cpuinfo``'s first ``model name``; else what ``platform``
+    says, which on Linux is often empty): float results of torch's and MKL's kernels can differ
+    between CPU models, so the results name it."""
+    try:
+        with open("/proc/cpuinfo", encoding="utf-8", errors="replace") as handle:
+            for line in handle:
+                if line.startswith("model name") and ":" in line:
+                    return " ".join(line.split(":", 1)[1].split())
+    except OSError:
+        pass
+    return platform.processor() or ""
+
+
 def run_meta(**extra: Any) -> dict[str, Any]:
-    """Date (UTC), commit, machine, CPU count, Python version and 1-minute load, plus ``extra``."""
+    """Date (UTC), commit, machine (architecture and CPU model), CPU count, Python version and
+    1-minute load, plus ``extra``."""
     commit = subprocess.run(
         ["git", "rev-parse", "--short", "HEAD"], capture_output=True, text=True, cwd=HERE
     ).stdout.strip()
     return {
         "date": dt.datetime.now(dt.UTC).isoformat(timespec="seconds"),
         "commit": commit,
-        "machine": f"{platform.machine()} {platform.processor() or ''}".strip(),
+        "machine": f"{platform.machine()} {cpu_model()}".strip(),
         "cpus": os.cpu_count(),
         "python": platform.python_version(),
         "load_1min": round(os.getloadavg()[0], 2),

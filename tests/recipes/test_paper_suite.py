@@ -1037,3 +1037,22 @@ def test_plan_and_jobs_take_the_transfer_stress_and_caption_suites(quick, capsys
     trained = [row for row in rows if row["method"].startswith("MAPPO")]
     assert trained and all(len(row["runs"]) == 2 for row in trained)
     assert all("att" in run for row in trained for run in row["runs"])
+
+
+def test_the_results_name_the_cpu_model(tmp_path):
+    """``run_meta``'s machine is the architecture and ``/proc/cpuinfo``'s model name (torch's
+    and MKL's float results can differ between CPU models); without that file, ``platform``'s."""
+    import platform
+
+    import _common
+
+    machine = _common.run_meta()["machine"]
+    assert machine.startswith(platform.machine())
+    cpuinfo = Path("/proc/cpuinfo")
+    if cpuinfo.is_file():  # Linux: the model name the kernel reports
+        names = [
+            x.split(":", 1)[1].strip()
+            for x in cpuinfo.read_text().splitlines()
+            if x.startswith("model name")
+        ]
+        assert not names or machine == f"{platform.machine()} {' '.join(names[0].split())}"
