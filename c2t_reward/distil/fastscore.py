@@ -41,7 +41,10 @@ from a jitted driver: the driver's cached machine code differed from its freshly
 in the last bits of the fastmath kernel's sums.
 
 The results equal the torch path's up to float32 rounding (the sums run in another order; the
-tests bound the difference). A record's score does not depend on the rest of its batch.
+tests bound the difference). A record's score does not depend on the rest of its batch, nor on
+the CPU numba compiles for: the kernel's fastmath leaves out reassociation and contraction, so
+its bits are the same on any x86-64 CPU (with them, Intel AVX-512 and AMD machines gave other
+last bits, and every C2T training diverged from there; the tests compile it for several CPUs).
 
 Supported: scorer variants ``fusion``, ``caption_only`` and ``numeric_only``, with caption
 variants ``full``, ``caption_only`` and ``numeric_only``, and no transformer blocks
@@ -624,8 +627,13 @@ def _prepare(
     return OK
 
 
-# fastmath without "nnan"/"ninf": the kernel tests for NaN (missing values) itself.
-_FAST = {"nsz", "arcp", "contract", "afn", "reassoc"}
+# fastmath without "nnan"/"ninf" (the kernel tests for NaN, missing values, itself) and without
+# "reassoc" and "contract": with those, LLVM vectorised the dot products' sums and fused their
+# products in an order that depends on the CPU it compiles for, so r_phi's last bits (and every
+# C2T training after them) differed between an Intel AVX-512 machine and an AMD one. Without
+# them every sum runs in the source's order on any x86-64 CPU; the loops vectorise across
+# independent outputs instead (the hidden layer reads its weights transposed).
+_FAST = {"nsz", "arcp", "afn"}
 
 
 @njit(cache=True, nogil=True, fastmath=_FAST, error_model="numpy")
@@ -669,6 +677,10 @@ def _score_kernel(values, rounded, numerics, net, tpl, enc, num, out_heads, out)
     d = head1_w.shape[0]
     dn = num_b.shape[0] if use_numerics else 0
     width_in = (dc if use_captions else 0) + dn
+    # the layers' weights input-major, so that each output's sum runs over the inputs in order
+    # while the inner loop runs across outputs (vectorised without reassociating any sum)
+    head1_wt = np.ascontiguousarray(head1_w[:, :width_in].T)
+    num_wt = np.ascontiguousarray(num_w.T) if use_numerics else num_w
     n_near = neighbour.shape[2]
     slot_id = np.zeros(n_slots, dtype=np.int64)
     slot_proj = np.zeros((n_slots + 1, LANES), dtype=np.float32)  # + a zero row
@@ -766,15 +778,21 @@ def _score_kernel(values, rounded, numerics, net, tpl, enc, num, out_heads, out)
                         x = num_fill[k] if math.isnan(v) else min(v, num_cap[k])
                     xnum[k] = np.float32((x - num_mean[k]) / num_std[k])
             for c in range(dn):
-                x = num_b[c]
-                for k in range(num_w.shape[1]):
-                    x += num_w[c, k] * xnum[k]
-                feat[dcap + c] = _silu(x)
+                feat[dcap + c] = num_b[c]
+            for k in range(num_wt.shape[0]):
+                xk = xnum[k]
+                for c in range(dn):
+                    feat[dcap + c] += num_wt[k, c] * xk
+            for c in range(dn):
+                feat[dcap + c] = _silu(feat[dcap + c])
         for c in range(d):
-            x = head1_b[c]
-            for k in range(width_in):
-                x += head1_w[c, k] * feat[k]
-            hidden[c] = _silu(x)
+            hidden[c] = head1_b[c]
+        for k in range(width_in):
+            fk = feat[k]
+            for c in range(d):
+                hidden[c] += head1_wt[k, c] * fk
+        for c in range(d):
+            hidden[c] = _silu(hidden[c])
         total = np.float32(0.0)
         for h in range(n_heads):
             x = head2_b[h]

@@ -347,3 +347,68 @@ def test_the_compiled_path_reads_the_exported_weights(data: Pairs) -> None:
     np.testing.assert_allclose(
         moved.score(records), moved.score(records, backend="torch"), rtol=RTOL, atol=ATOL
     )
+
+
+_SCORE_BITS = """
+import hashlib, sys
+import numpy as np
+from c2t_reward.distil.scorer import Scorer
+records = np.load(sys.argv[1])
+for path in sys.argv[2:]:
+    scores = np.concatenate(
+        [Scorer.load(path).score(records[i : i + 12]) for i in range(0, len(records), 12)]
+    )
+    print(hashlib.sha256(scores.tobytes()).hexdigest())
+"""
+
+
+def _cpus_to_compile_for() -> list[str]:
+    """numba target CPUs whose code this machine runs: the host, plain x86-64, and the Intel
+    AVX2 and AVX-512 ones where this CPU has their instructions (on which the kernel's bits
+    once differed from an AMD machine's)."""
+    import llvmlite.binding as llvm
+
+    features = llvm.get_host_cpu_features()
+    cpus = ["host", "generic"]
+    if features.get("avx2") and features.get("fma"):
+        cpus.append("haswell")
+    if all(features.get(f) for f in ("avx512f", "avx512bw", "avx512dq", "avx512vl", "avx512cd")):
+        cpus.append("skylake-avx512")
+    return cpus
+
+
+def test_scores_are_the_same_bits_for_whatever_cpu_numba_compiles_for(
+    scorers: dict, tmp_path
+) -> None:
+    """r_phi's bits may not depend on the CPU: one C2T training follows them, and a kernel whose
+    sums LLVM reordered per CPU made every C2T training on an Intel AVX-512 machine differ from
+    an AMD one's (the ext trainings, which read no r_phi, agreed). Each CPU compiles the kernel
+    afresh (its own numba cache) in a process of its own."""
+    import os
+    import subprocess
+    import sys
+
+    records = np.concatenate([make_records(200, np.random.default_rng(4)), edge_records(100, 5)])
+    np.save(tmp_path / "records.npy", records)
+    paths = []
+    for name in ("fusion", "numeric_only", "two_heads"):
+        paths.append(str(scorers[name].save(tmp_path / f"{name}.pt")))
+    (tmp_path / "bits.py").write_text(_SCORE_BITS)
+    found = {}
+    for cpu in _cpus_to_compile_for():
+        env = {**os.environ, "NUMBA_CACHE_DIR": str(tmp_path / f"numba-{cpu}")}
+        env.pop("NUMBA_CPU_NAME", None)
+        if cpu != "host":
+            env["NUMBA_CPU_NAME"] = cpu
+        run = subprocess.run(
+            [sys.executable, str(tmp_path / "bits.py"), str(tmp_path / "records.npy"), *paths],
+            capture_output=True,
+            text=True,
+            env=env,
+            timeout=600,
+        )
+        assert run.returncode == 0, run.stderr[-2000:]
+        found[cpu] = run.stdout.split()
+        assert len(found[cpu]) == len(paths)
+    assert len(found) >= 2
+    assert all(bits == found["host"] for bits in found.values()), found
