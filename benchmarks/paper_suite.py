@@ -65,9 +65,9 @@ before anything trains; a run that differs stops it, naming the row, seed and me
 no longer reproduces the stored runs). The stored rows this run does not make (another
 scenario, a method left out) are kept, and this run's rows the stored run lacks are added: each
 row keeps its own seeds (the main and scale tables' ``seeds`` column). ``--replace-stored
-'MAPPO c2t'`` replaces the stored rows of those methods on this run's scenarios by this run's,
-uncompared, where this machine does not reproduce them (the rest is still checked; the results
-name the rows replaced).
+'MAPPO c2t'`` puts this run's rows of those methods in the place of the stored ones, uncompared,
+where the stored ones are not reproduced (the rest is still checked; a stored row of theirs that
+this run did not make stays; the results name the rows replaced and those kept).
 
 ``--methods 'Advanced-CoLight' 'MAPPO c2t'`` trains only those methods of the main and scale
 suites (the controllers always run); ``--from-cache`` trains nothing, and the main, scale, curves
@@ -1621,19 +1621,23 @@ class StoredRun:
     def without(
         self, suite: str, methods: tuple[str, ...], scenarios: tuple[str, ...]
     ) -> StoredRun:
-        """This stored run less its rows of ``methods`` (:attr:`Combinable.method`) on
-        ``scenarios`` (a row with no scenario, as the ablation's, is on every one): the rows that
-        this run's own replace (``--replace-stored``), neither compared nor kept. The labels of
-        the rows dropped are in the data's ``replaced`` list."""
+        """This stored run with its rows of ``methods`` (:attr:`Combinable.method`) on
+        ``scenarios`` (a row with no scenario, as the ablation's, is on every one) set aside
+        (the data's ``replaceable`` list; ``--replace-stored``): they are not compared with this
+        run's, and :meth:`combine` puts this run's row in the place of each one this run makes,
+        keeping the others as stored."""
         how = COMBINABLE[suite]
 
-        def dropped(row: dict) -> bool:
+        def aside(row: dict) -> bool:
             where = row.get("scenario")
             return how.method(row) in methods and (where is None or where in scenarios)
 
         rows = self.data["rows"]
-        gone = [how.label(row) for row in rows if dropped(row)]
-        data = {**self.data, "rows": [r for r in rows if not dropped(r)], "replaced": gone}
+        data = {
+            **self.data,
+            "rows": [r for r in rows if not aside(r)],
+            "replaceable": [r for r in rows if aside(r)],
+        }
         return StoredRun(self.path, data)
 
     @property
@@ -1698,20 +1702,16 @@ class StoredRun:
         stored runs. Returns the rows (each trained one with its ``seeds``), the union of the
         seeds and what was combined (for the results' metadata)."""
         how = COMBINABLE[suite]
-        replaced = list(self.data.get("replaced", ()))
-        lost = sorted(set(replaced) - {how.label(row) for row in rows})
-        if lost:
-            raise SuiteError(
-                f"--replace-stored: this run has no {', '.join(lost)} row (none of its "
-                f"trainings is in the cache or ran here), so the stored one would be lost; "
-                f"train it first, or leave its method out of --replace-stored"
-            )
+        ours = {how.name(row) for row in rows}
+        aside = self.data.get("replaceable", [])
+        replaced = [how.label(row) for row in aside if how.name(row) in ours]
+        kept = [row for row in aside if how.name(row) not in ours]  # this run made none of it
         checked = self.check(suite, rows, seeds)
         checked["trained"] |= reproduced
         if not checked["trained"]:
             raise self.unchecked(suite)
         merged: dict[tuple, dict] = {}
-        for row in self.data["rows"]:
+        for row in [*self.data["rows"], *kept]:
             seeded = {} if how.seed_free(row) else {"seeds": list(self.row_seeds(row))}
             merged[how.name(row)] = {**row, **seeded}
         added = []
@@ -1741,6 +1741,7 @@ class StoredRun:
             "runs_checked": {k: len(v) for k, v in checked.items()},
             "rows_added": [label for label in added if label not in replaced],
             **({"rows_replaced": replaced} if replaced else {}),
+            **({"rows_not_replaced": [how.label(row) for row in kept]} if kept else {}),
         }
         return out, shown, info
 
@@ -2261,6 +2262,11 @@ def run_suites(
                     f"; its {', '.join(combined['rows_replaced'])} rows replaced by this run's "
                     "(--replace-stored)"
                 )
+            if combined.get("rows_not_replaced"):
+                stored_note += (
+                    f"; its {', '.join(combined['rows_not_replaced'])} rows kept as stored (this "
+                    "run made none of them)"
+                )
         timing = _table(
             ["run", "kind", "wall (s)", "from the cache"],
             [[x.name, x.kind, _wall_cell(x), "yes" if x.cached else "no"] for x in runs],
@@ -2763,11 +2769,12 @@ def main(argv: list[str] | None = None) -> int:
         "--replace-stored",
         nargs="+",
         metavar="METHOD",
-        help="with --combine-with: the stored rows of these methods (or ablation arms) on this "
-        "run's scenarios are replaced by this run's instead of compared with them, for stored "
-        "runs that this machine does not reproduce (the results JSON's combined_with lists the "
-        "rows replaced, the tables' caption says so); every other stored training and "
-        "controller is still checked",
+        help="with --combine-with: this run's rows of these methods (or ablation arms) take the "
+        "place of the stored ones instead of being compared with them, for stored runs that "
+        "this code does not reproduce (another machine's, older code's); a stored row of theirs "
+        "that this run does not make stays as stored; the results JSON's combined_with lists "
+        "the rows replaced and those kept, the tables' caption says so; every other stored "
+        "training and controller is still checked",
     )
     parser.add_argument(
         "--methods",

@@ -460,13 +460,25 @@ def test_replace_stored_puts_this_runs_rows_in_place_of_the_stored_ones(stored, 
         (dict(replace_stored=("MAPPO x",)), "--replace-stored: unknown MAPPO x"),
         (dict(replace_stored=("CoLight",)), "no CoLight row on this run's scenarios"),
         (dict(replace_stored=("MAPPO c2t",), combine_with=None), "add --combine-with"),
-        (  # this run makes no c2t row, so the stored one would be lost
-            dict(replace_stored=("MAPPO c2t",), methods=("MAPPO ext",), combine_with=store),
-            "this run has no grid_3x4 MAPPO c2t row",
-        ),
     ):
         with pytest.raises(paper_suite.SuiteError, match=re.escape(message)):
             paper_suite.run_suites(["main"], **{**kw, **bad})
+    # a stored row this run does not make (its method left out) stays as stored, uncompared
+    shutil.copytree(store, tmp_path / "again")
+    _tamper(tmp_path / "again", "main", "MAPPO c2t", 0, "att", 1.01)
+    kept = paper_suite.run_suites(
+        ["main"],
+        **{**kw, "combine_with": tmp_path / "again"},
+        replace_stored=("MAPPO c2t",),
+        methods=("MAPPO ext",),
+    )
+    saved = json.loads((out / "main.json").read_text())["combined_with"]
+    assert "rows_replaced" not in saved and saved["rows_not_replaced"] == ["grid_3x4 MAPPO c2t"]
+    c2t = next(r for r in kept["main"].rows if r["method"] == "MAPPO c2t")
+    before = next(r for r in first["main"].rows if r["method"] == "MAPPO c2t")
+    assert c2t["runs"][0]["att"] == 1.01 * before["runs"][0]["att"]
+    assert c2t["runs"][1] == before["runs"][1]
+    assert "MAPPO c2t rows kept as stored" in (out / "main.md").read_text()
 
 
 def test_a_stored_run_that_cannot_combine_is_refused_before_anything_runs(stored, tmp_path):
