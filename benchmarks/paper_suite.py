@@ -2118,9 +2118,9 @@ REPLACEABLE = tuple(dict.fromkeys((*MAIN_METHODS, *SCALE_METHODS, "MAPPO ext", *
 def _stored_runs(
     where: Path, runner: Runner, suites: list[str], replace_stored: tuple[str, ...] | None
 ) -> dict[str, StoredRun]:
-    """Each of ``suites``' stored run in ``where`` (:meth:`StoredRun.find`), less the rows
-    that ``replace_stored`` names on this run's scenarios (:meth:`StoredRun.without`); refused
-    where a label is unknown or drops no stored row of any of them."""
+    """Each of ``suites``' stored run in ``where`` (:meth:`StoredRun.find`), with the rows
+    that ``replace_stored`` names on this run's scenarios set aside (:meth:`StoredRun.without`);
+    refused where a label is unknown or names no stored row of any of them."""
     found = {name: StoredRun.find(where, runner.key(name), runner, name) for name in suites}
     if not replace_stored:
         return found
@@ -2133,10 +2133,8 @@ def _stored_runs(
     hit: set[str] = set()
     for name in suites:
         scenarios = _scenario_names(getattr(runner.scenarios, SUITE_SCENARIOS[name]))
-        before = found[name].data["rows"]
         found[name] = found[name].without(name, tuple(replace_stored), scenarios)
-        kept = {id(row) for row in found[name].data["rows"]}
-        hit |= {COMBINABLE[name].method(row) for row in before if id(row) not in kept}
+        hit |= {COMBINABLE[name].method(row) for row in found[name].data["replaceable"]}
     idle = [m for m in replace_stored if m not in hit]
     if idle:
         raise SuiteError(
@@ -2172,9 +2170,10 @@ def run_suites(
     scale suites' trainings to those methods; ``from_cache`` trains nothing: the tables hold
     the trainings the cache has (the scorers, controllers and zero-shot evaluations
     still run where not cached). ``replace_stored`` (method labels, with ``combine_with``):
-    the stored rows of those methods on this run's scenarios are replaced by this run's, not
-    compared with them (:meth:`StoredRun.without`), for runs that this machine does not
-    reproduce; the results name the rows replaced."""
+    this run's rows of those methods take the place of the stored ones on this run's
+    scenarios, not compared with them (:meth:`StoredRun.without`), for stored runs that this
+    code does not reproduce; a stored row of theirs that this run does not make stays; the
+    results name the rows replaced and those kept."""
     suites, runner = _suite_runner(
         suites,
         budget,
