@@ -42,9 +42,11 @@ in the last bits of the fastmath kernel's sums.
 
 The results equal the torch path's up to float32 rounding (the sums run in another order; the
 tests bound the difference). A record's score does not depend on the rest of its batch, nor on
-the CPU numba compiles for: the kernel's fastmath leaves out reassociation and contraction, so
-its bits are the same on any x86-64 CPU (with them, Intel AVX-512 and AMD machines gave other
-last bits, and every C2T training diverged from there; the tests compile it for several CPUs).
+the CPU numba compiles for: the kernel's fastmath leaves out reassociation, contraction and the
+approximate reciprocal square root (with them, Intel AVX-512 and AMD machines gave other last
+bits, and every C2T training diverged from there), so it computes IEEE sums, products, square
+roots and quotients in the source's order; the tests compile it for several CPUs and check that
+no estimate instruction is emitted.
 
 Supported: scorer variants ``fusion``, ``caption_only`` and ``numeric_only``, with caption
 variants ``full``, ``caption_only`` and ``numeric_only``, and no transformer blocks
@@ -627,13 +629,16 @@ def _prepare(
     return OK
 
 
-# fastmath without "nnan"/"ninf" (the kernel tests for NaN, missing values, itself) and without
-# "reassoc" and "contract": with those, LLVM vectorised the dot products' sums and fused their
-# products in an order that depends on the CPU it compiles for, so r_phi's last bits (and every
-# C2T training after them) differed between an Intel AVX-512 machine and an AMD one. Without
-# them every sum runs in the source's order on any x86-64 CPU; the loops vectorise across
-# independent outputs instead (the hidden layer reads its weights transposed).
-_FAST = {"nsz", "arcp", "afn"}
+# fastmath "nsz" only (no signed zeros: the ReLU's max vectorises). Not "nnan"/"ninf": the kernel
+# tests for NaN (missing values) itself. Not "reassoc" and "contract": with them LLVM vectorised
+# the dot products' sums and fused their products in an order that depends on the CPU it
+# compiles for, so r_phi's last bits (and every C2T training after them) differed between an
+# Intel AVX-512 machine and an AMD one; without them every sum runs in the source's order and
+# the loops vectorise across independent outputs instead (the layers read their weights
+# input-major). Not "arcp" and "afn": with them the LayerNorm's 1 / sqrt became ``rsqrtss`` and a
+# Newton step, an estimate whose bits are the CPU maker's, not IEEE's. The test suite checks
+# the bits for several CPU targets and that no estimate instruction is emitted.
+_FAST = {"nsz"}
 
 
 @njit(cache=True, nogil=True, fastmath=_FAST, error_model="numpy")

@@ -412,3 +412,21 @@ def test_scores_are_the_same_bits_for_whatever_cpu_numba_compiles_for(
         assert len(found[cpu]) == len(paths)
     assert len(found) >= 2
     assert all(bits == found["host"] for bits in found.values()), found
+
+
+def test_the_kernel_uses_no_estimate_instructions(scorers: dict) -> None:
+    """No ``rsqrt``/``rcp`` in the compiled kernel: those instructions' bits are the CPU
+    maker's (Intel's and AMD's differ), so r_phi would still differ between machines that the
+    per-target test above, on one machine, cannot tell apart. ``arcp`` made LLVM turn the
+    LayerNorm's ``1 / sqrt`` into ``rsqrtss`` and a Newton step."""
+    import re
+
+    from c2t_reward.distil import fastscore
+
+    scorers["fusion"].score(make_records(20, np.random.default_rng(1)))  # compiled by now
+    listings = fastscore._score_kernel.inspect_asm()
+    assert listings
+    for listing in listings.values():
+        found = sorted(set(re.findall(r"\b(v?(?:rsqrt|rcp)\w*)\b", listing)))
+        assert not found, found
+        assert re.search(r"\bv?sqrtss\b", listing)  # the LayerNorm's exact square root
