@@ -906,7 +906,15 @@ def test_ctrl_c_stops_the_running_jobs(tmp_path):
     out = tmp_path / "out"
     argv = [sys.executable, str(BENCH / "paper_suite.py"), "--suite", "main", "--budget", "quick"]
     argv += ["--out", str(out), "--seeds", "3", "--no-rl-baselines", "--no-write", "--jobs", "2"]
-    proc = subprocess.Popen(argv, stdout=subprocess.PIPE, stderr=subprocess.STDOUT, text=True)
+    # SIGINT at its default in the child: a test run started in the background by a
+    # non-interactive shell (``make test &``) inherits it ignored, and Python keeps it so
+    proc = subprocess.Popen(
+        argv,
+        stdout=subprocess.PIPE,
+        stderr=subprocess.STDOUT,
+        text=True,
+        preexec_fn=lambda: signal.signal(signal.SIGINT, signal.SIG_DFL),
+    )
     deadline = time.monotonic() + 300
     while len(list((out / "logs").glob("*.log"))) < 2:  # both workers started
         assert proc.poll() is None and time.monotonic() < deadline, proc.stdout.read()
