@@ -421,11 +421,20 @@ def test_the_kernel_uses_no_estimate_instructions(scorers: dict) -> None:
     LayerNorm's ``1 / sqrt`` into ``rsqrtss`` and a Newton step."""
     import re
 
+    import numba
+
     from c2t_reward.distil import fastscore
 
-    scorers["fusion"].score(make_records(20, np.random.default_rng(1)))  # compiled by now
-    listings = fastscore._score_kernel.inspect_asm()
-    assert listings
+    scorers["fusion"].score(make_records(20, np.random.default_rng(1)))  # its signature known
+    kernel = fastscore._score_kernel
+    # compiled afresh with the kernel's own options: numba lists no assembly for code it took
+    # from its cache
+    options = {k: v for k, v in kernel.targetoptions.items() if k not in ("cache", "nopython")}
+    fresh = numba.njit(**options)(kernel.py_func)
+    for signature in kernel.signatures:
+        fresh.compile(signature)
+    listings = fresh.inspect_asm()
+    assert listings and options["fastmath"] == fastscore._FAST
     for listing in listings.values():
         found = sorted(set(re.findall(r"\b(v?(?:rsqrt|rcp)\w*)\b", listing)))
         assert not found, found
