@@ -1580,6 +1580,8 @@ class StoredRun:
 
     path: Path
     data: dict
+    # its rows that this run's replace (--replace-stored; :meth:`without`), out of ``data``
+    replaceable: list[dict] = field(default_factory=list)
 
     @classmethod
     def find(cls, where: Path, key: str, r: Runner, suite: str) -> StoredRun:
@@ -1623,7 +1625,7 @@ class StoredRun:
     ) -> StoredRun:
         """This stored run with its rows of ``methods`` (:attr:`Combinable.method`) on
         ``scenarios`` (a row with no scenario, as the ablation's, is on every one) set aside
-        (the data's ``replaceable`` list; ``--replace-stored``): they are not compared with this
+        (:attr:`replaceable`; ``--replace-stored``): they are not compared with this
         run's, and :meth:`combine` puts this run's row in the place of each one this run makes,
         keeping the others as stored."""
         how = COMBINABLE[suite]
@@ -1633,12 +1635,8 @@ class StoredRun:
             return how.method(row) in methods and (where is None or where in scenarios)
 
         rows = self.data["rows"]
-        data = {
-            **self.data,
-            "rows": [r for r in rows if not aside(r)],
-            "replaceable": [r for r in rows if aside(r)],
-        }
-        return StoredRun(self.path, data)
+        kept = {**self.data, "rows": [r for r in rows if not aside(r)]}
+        return StoredRun(self.path, kept, [r for r in rows if aside(r)])
 
     @property
     def seeds(self) -> tuple[int, ...]:
@@ -1703,7 +1701,7 @@ class StoredRun:
         seeds and what was combined (for the results' metadata)."""
         how = COMBINABLE[suite]
         ours = {how.name(row) for row in rows}
-        aside = self.data.get("replaceable", [])
+        aside = self.replaceable
         replaced = [how.label(row) for row in aside if how.name(row) in ours]
         kept = [row for row in aside if how.name(row) not in ours]  # this run made none of it
         checked = self.check(suite, rows, seeds)
@@ -2134,7 +2132,7 @@ def _stored_runs(
     for name in suites:
         scenarios = _scenario_names(getattr(runner.scenarios, SUITE_SCENARIOS[name]))
         found[name] = found[name].without(name, tuple(replace_stored), scenarios)
-        hit |= {COMBINABLE[name].method(row) for row in found[name].data["replaceable"]}
+        hit |= {COMBINABLE[name].method(row) for row in found[name].replaceable}
     idle = [m for m in replace_stored if m not in hit]
     if idle:
         raise SuiteError(

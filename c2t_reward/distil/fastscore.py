@@ -652,7 +652,8 @@ def _score_kernel(values, rounded, numerics, net, tpl, enc, num, out_heads, out)
         rounded: ``float64[n, n_slots]`` their rounded forms (what the caption reads).
         numerics: ``float32[n, n_columns]`` standardised ``x(o)`` when ``num.from_slots`` is
             false (otherwise unused).
-        net: The :class:`FrozenNet`.
+        net: The :class:`FrozenNet` as :func:`_input_major` gives it (``numeric_w`` and
+            ``head_hidden_w`` transposed).
         tpl: The :class:`CaptionTemplate`.
         enc: The :class:`CaptionLayouts` (caption vectors :data:`LANES` wide, zero beyond
             ``enc.width``).
@@ -674,18 +675,14 @@ def _score_kernel(values, rounded, numerics, net, tpl, enc, num, out_heads, out)
     static, neighbour, token_slot, lengths = enc.static, enc.neighbour, enc.token_slot, enc.lengths
     dc, context, vocab, value_w = enc.width, enc.context, enc.vocab, enc.value_w
     norm_w, norm_b = net.norm_w, net.norm_b
-    num_w, num_b = net.numeric_w, net.numeric_b
-    head1_w, head1_b = net.head_hidden_w, net.head_hidden_b
+    num_wt, num_b = net.numeric_w, net.numeric_b  # input-major (_input_major)
+    head1_wt, head1_b = net.head_hidden_w, net.head_hidden_b  # input-major (_input_major)
     head2_w, head2_b = net.head_out_w, net.head_out_b
     head_weights = net.head_weights
     n, n_slots = values.shape
-    d = head1_w.shape[0]
+    d = head1_b.shape[0]
     dn = num_b.shape[0] if use_numerics else 0
     width_in = (dc if use_captions else 0) + dn
-    # the layers' weights input-major, so that each output's sum runs over the inputs in order
-    # while the inner loop runs across outputs (vectorised without reassociating any sum)
-    head1_wt = np.ascontiguousarray(head1_w[:, :width_in].T)
-    num_wt = np.ascontiguousarray(num_w.T) if use_numerics else num_w
     n_near = neighbour.shape[2]
     slot_id = np.zeros(n_slots, dtype=np.int64)
     slot_proj = np.zeros((n_slots + 1, LANES), dtype=np.float32)  # + a zero row
@@ -808,6 +805,17 @@ def _score_kernel(values, rounded, numerics, net, tpl, enc, num, out_heads, out)
         out[i] = total
 
 
+def _input_major(net: FrozenNet) -> FrozenNet:
+    """``net`` with its numeric and hidden layers' weights transposed (``[inputs, outputs]``,
+    contiguous), as :func:`_score_kernel` reads them: each output's sum then runs over the
+    inputs in order while the inner loop runs across outputs, vectorised without reassociating
+    any sum. Done once per scorer, not per call."""
+    return net._replace(
+        numeric_w=np.ascontiguousarray(net.numeric_w.T),
+        head_hidden_w=np.ascontiguousarray(net.head_hidden_w.T),
+    )
+
+
 # ------------------------------------------------------------------------------ scorer
 def unsupported_reason(config: Any) -> str | None:
     """Why a scorer of ``config`` (a :class:`~c2t_reward.distil.scorer.ScorerConfig`) has no
@@ -887,7 +895,7 @@ class CompiledScorer:
         self.n_heads = int(net.head_out_b.shape[0])
         # the structs as plain tuples, as the kernels take them (module docstring)
         self._structs = (
-            tuple(net),
+            tuple(_input_major(net)),
             tuple(self.template),
             tuple(self.layouts),
             tuple(self.numeric_plan),
