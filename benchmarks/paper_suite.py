@@ -38,8 +38,9 @@ full row) run once. Configs are composed by Hydra (``recipes.config.compose_conf
 same overrides a ``python -m recipes.mappo`` command line takes; each run's overrides are kept
 in its cache folder's ``done.json``, with its wall time summed over every attempt (a killed
 run's rerun counts the killed part too; ``elapsed.json`` keeps it, :class:`AttemptClock`).
-A stage is computed by one process at a time (:class:`StageLock`): a command that asks for a
-training another process is running waits for it and takes its result.
+A stage is computed by one process at a time (:class:`recipes.pipeline.StageLock`, which the
+pipeline's own stages take too): a command that asks for a training or a scorer another
+process is computing waits for it and takes its result.
 
 Outputs: ``--out``/<suite>.md and .json, figures as PNG beside them; with ``--budget paper``
 also a dated block per suite in ``benchmarks/RESULTS.md`` (date, machine, commit, budget,
@@ -419,46 +420,6 @@ class AttemptClock:
             self.save()
 
 
-class StageLock:
-    """An exclusive lock on one cached stage, across processes on this machine.
-
-    Held while the stage is computed, as ``.<folder>.lock`` beside the stage's folder (hidden:
-    no ``train-*`` listing of the cache takes it for a stage), an ``flock`` that the kernel
-    releases when its process dies, however it dies: a stale lock file locks nothing. A second
-    process asking for the same stage logs that it waits, then finds it finished and takes it
-    from the cache, instead of training into the same folder and adding its own time to the
-    same :class:`AttemptClock`. ``--jobs`` never asks for one stage twice (a plan lists each
-    key once); overlapping commands of ``--plan`` can."""
-
-    def __init__(self, folder: Path, name: str, log: Callable[[str], Any] = print) -> None:
-        self.path = folder.with_name(f".{folder.name}.lock")
-        self.name = name
-        self.log = log
-        self._handle: Any = None
-
-    def __enter__(self) -> StageLock:
-        import fcntl
-
-        self.path.parent.mkdir(parents=True, exist_ok=True)
-        self._handle = self.path.open("a")
-        try:
-            fcntl.flock(self._handle, fcntl.LOCK_EX | fcntl.LOCK_NB)
-        except BlockingIOError:
-            self.log(f"[wait] {self.name}: another process is computing it ({self.path})")
-            try:
-                fcntl.flock(self._handle, fcntl.LOCK_EX)
-            except BaseException:  # Ctrl-C while waiting: nothing was computed here
-                self._handle.close()
-                raise
-        return self
-
-    def __exit__(self, *exc: object) -> None:
-        import fcntl
-
-        fcntl.flock(self._handle, fcntl.LOCK_UN)
-        self._handle.close()
-
-
 def scorer_digest(path: str | Path) -> str:
     """A digest of what a saved scorer (``Scorer.save``'s file) computes with: its weights,
     tokenizer, numeric standardisation, config and caption variant, not its metrics or package
@@ -570,7 +531,7 @@ class Runner:
 
     # -------------------------------------------------------------- cached stages
     def _cached(self, kind: str, name: str, key: str, compute) -> dict:
-        from recipes.pipeline import Stage
+        from recipes.pipeline import Stage, StageLock
 
         stage = Stage(self.cache, kind, key)
         if stage.done:

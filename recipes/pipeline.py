@@ -21,12 +21,14 @@ a killed run resumes at the stage it was in, and a stage built by other code is 
 from __future__ import annotations
 
 import argparse
+import contextlib
 import hashlib
 import json
 import math
 import shutil
 import sys
 import time
+from collections.abc import Callable, Iterator
 from dataclasses import asdict, dataclass
 from pathlib import Path
 from typing import Any
@@ -101,6 +103,49 @@ def source_digest(parts: tuple[str, ...] = SOURCE_PARTS) -> str:
     return h.hexdigest()[:16]
 
 
+class StageLock:
+    """An exclusive lock on one cached stage, across processes on this machine.
+
+    Held while the stage is computed, as ``.<folder>.lock`` beside the stage's folder (hidden:
+    no ``train-*`` listing of the cache takes it for a stage), an ``flock`` that the kernel
+    releases when its process dies, however it dies: a stale lock file locks nothing. A second
+    process asking for the same stage logs that it waits, then finds it finished and takes it
+    from the cache, instead of computing into the same folder (where its
+    :meth:`Stage.start` would delete what the other is writing; in the paper suite, add its
+    own time to the same ``AttemptClock``). :meth:`Stage.claim` takes it for the pipeline's
+    stages, so two ``c2t pipeline`` commands, or two paper-suite commands that need one new
+    scorer, share the collection, labelling and fit; the paper suite's trainings take it
+    too."""
+
+    def __init__(self, folder: Path, name: str, log: Callable[[str], Any] = print) -> None:
+        self.path = folder.with_name(f".{folder.name}.lock")
+        self.name = name
+        self.log = log
+        self._handle: Any = None
+
+    def __enter__(self) -> StageLock:
+        import fcntl
+
+        self.path.parent.mkdir(parents=True, exist_ok=True)
+        self._handle = self.path.open("a")
+        try:
+            fcntl.flock(self._handle, fcntl.LOCK_EX | fcntl.LOCK_NB)
+        except BlockingIOError:
+            self.log(f"[wait] {self.name}: another process is computing it ({self.path})")
+            try:
+                fcntl.flock(self._handle, fcntl.LOCK_EX)
+            except BaseException:  # Ctrl-C while waiting: nothing was computed here
+                self._handle.close()
+                raise
+        return self
+
+    def __exit__(self, *exc: object) -> None:
+        import fcntl
+
+        fcntl.flock(self._handle, fcntl.LOCK_UN)
+        self._handle.close()
+
+
 class Stage:
     """A cached stage folder: ``<cache>/<name>-<key>/`` with ``done.json`` once complete."""
 
@@ -113,6 +158,17 @@ class Stage:
     def done(self) -> bool:
         """True when the stage finished before (its outputs can be reused)."""
         return (self.dir / "done.json").exists()
+
+    @contextlib.contextmanager
+    def claim(self, log: Callable[[str], Any] = print) -> Iterator[bool]:
+        """``with stage.claim() as todo:``: ``todo`` is True when this process is to compute
+        the stage, under its :class:`StageLock` for the ``with`` block; False when it is done
+        (before, or by the process this one waited for): take it from the cache."""
+        if self.done:
+            yield False
+            return
+        with StageLock(self.dir, f"{self.name} stage {self.key}", log):
+            yield not self.done
 
     def start(self) -> Path:
         """A clean folder for a (re)run of the stage."""
@@ -200,31 +256,32 @@ def scorer_stages(
         "collect",
         _digest("collect", scenario, asdict(budget), seed, version, RECORD_INSTANT, source),
     )
-    if not st_collect.done:
-        computed.append("collect")
-        t = time.perf_counter()
-        folder = st_collect.start()
-        log(f"[1/5] collecting records on {scenario}: {', '.join(budget.collect_controllers)}")
-        # the records at the training env's decision points, as the reward wrapper sees them
-        env = compose_config([f"env.scenario={scenario}"]).env
-        options = {k: v for k, v in env_options(env).items() if k not in ("horizon", "dt")}
-        buffers = [
-            collect(
-                scenario,
-                ctl,
-                episodes=1,
-                seed=seed + k,
-                seconds=budget.seconds,
-                dt=env.dt,
-                env_options=options,
-            )
-            for k, ctl in enumerate(budget.collect_controllers)
-        ]
-        buffer = ObservationBuffer.concatenate(buffers)
-        buffer.save(folder / "buffer.npz")
-        st_collect.finish({"records": len(buffer.records), "seconds": time.perf_counter() - t})
-    else:
-        log(f"[1/5] collect: cached ({st_collect.dir.name})")
+    with st_collect.claim(log) as todo:
+        if todo:
+            computed.append("collect")
+            t = time.perf_counter()
+            folder = st_collect.start()
+            log(f"[1/5] collecting records on {scenario}: {', '.join(budget.collect_controllers)}")
+            # the records at the training env's decision points, as the reward wrapper sees them
+            env = compose_config([f"env.scenario={scenario}"]).env
+            options = {k: v for k, v in env_options(env).items() if k not in ("horizon", "dt")}
+            buffers = [
+                collect(
+                    scenario,
+                    ctl,
+                    episodes=1,
+                    seed=seed + k,
+                    seconds=budget.seconds,
+                    dt=env.dt,
+                    env_options=options,
+                )
+                for k, ctl in enumerate(budget.collect_controllers)
+            ]
+            buffer = ObservationBuffer.concatenate(buffers)
+            buffer.save(folder / "buffer.npz")
+            st_collect.finish({"records": len(buffer.records), "seconds": time.perf_counter() - t})
+        else:
+            log(f"[1/5] collect: cached ({st_collect.dir.name})")
     buffer = ObservationBuffer.load(st_collect.dir / "buffer.npz")
     timings["collect"] = st_collect.info()["seconds"]
 
@@ -243,33 +300,34 @@ def scorer_stages(
             the_prompt.sha256,
         ),
     )
-    if not st_label.done:
-        computed.append("label")
-        t = time.perf_counter()
-        folder = st_label.start()
-        log(f"[2/5] labelling {budget.n_pairs} caption pairs with the {judge} judge ({prompt})")
-        pairs = sample_pairs(buffer, budget.n_pairs, pair_cfg, seed=seed)
-        # the label store lives beside the cache so that a rerun never asks a judge twice
-        labels = label_pairs(
-            buffer,
-            pairs,
-            the_judge,
-            the_prompt,
-            LabelStore(out / "labels.sqlite"),
-            progress=progress,
-        )
-        labels.save(folder / "labels.npz")
-        stats = labels.stats
-        st_label.finish(
-            {
-                "pairs": len(pairs.a),
-                "decisive": len(labels.a_idx),
-                "stats": asdict(stats) if stats is not None else {},
-                "seconds": time.perf_counter() - t,
-            }
-        )
-    else:
-        log(f"[2/5] label: cached ({st_label.dir.name})")
+    with st_label.claim(log) as todo:
+        if todo:
+            computed.append("label")
+            t = time.perf_counter()
+            folder = st_label.start()
+            log(f"[2/5] labelling {budget.n_pairs} caption pairs with the {judge} judge ({prompt})")
+            pairs = sample_pairs(buffer, budget.n_pairs, pair_cfg, seed=seed)
+            # the label store lives beside the cache so that a rerun never asks a judge twice
+            labels = label_pairs(
+                buffer,
+                pairs,
+                the_judge,
+                the_prompt,
+                LabelStore(out / "labels.sqlite"),
+                progress=progress,
+            )
+            labels.save(folder / "labels.npz")
+            stats = labels.stats
+            st_label.finish(
+                {
+                    "pairs": len(pairs.a),
+                    "decisive": len(labels.a_idx),
+                    "stats": asdict(stats) if stats is not None else {},
+                    "seconds": time.perf_counter() - t,
+                }
+            )
+        else:
+            log(f"[2/5] label: cached ({st_label.dir.name})")
     labels = LabelSet.load(st_label.dir / "labels.npz")
     timings["label"] = st_label.info()["seconds"]
     if len(labels.a_idx) < 10:
@@ -285,16 +343,17 @@ def scorer_stages(
     except TypeError as exc:
         raise PipelineError(f"scorer_options: {exc}") from None
     st_scorer = Stage(cache, "scorer", _digest(st_label.key, scorer_cfg.to_dict()))
-    if not st_scorer.done:
-        computed.append("scorer")
-        t = time.perf_counter()
-        folder = st_scorer.start()
-        log(f"[3/5] fitting the Bradley-Terry scorer on {len(labels.a_idx)} decisive labels")
-        result = fit_labels(buffer, labels, scorer_cfg)
-        result.scorer.save(folder / "scorer.pt")
-        st_scorer.finish({"metrics": result.metrics, "seconds": time.perf_counter() - t})
-    else:
-        log(f"[3/5] scorer: cached ({st_scorer.dir.name})")
+    with st_scorer.claim(log) as todo:
+        if todo:
+            computed.append("scorer")
+            t = time.perf_counter()
+            folder = st_scorer.start()
+            log(f"[3/5] fitting the Bradley-Terry scorer on {len(labels.a_idx)} decisive labels")
+            result = fit_labels(buffer, labels, scorer_cfg)
+            result.scorer.save(folder / "scorer.pt")
+            st_scorer.finish({"metrics": result.metrics, "seconds": time.perf_counter() - t})
+        else:
+            log(f"[3/5] scorer: cached ({st_scorer.dir.name})")
     scorer_path = st_scorer.dir / "scorer.pt"
     timings["scorer"] = st_scorer.info()["seconds"]
 
@@ -391,45 +450,47 @@ def run_pipeline(
                 source,
             ),
         )
-        if not st_train.done:
-            from recipes.mappo import train
+        with st_train.claim(log) as todo:
+            if todo:
+                from recipes.mappo import train
 
-            log(f"[4/5] training MAPPO with reward={reward} ({budget.iterations} iterations)")
-            t = time.perf_counter()
-            folder = st_train.dir
-            folder.mkdir(parents=True, exist_ok=True)
-            # a killed training resumes from its checkpoint
-            resume = (folder / "checkpoint.pt").exists()
-            result = train(
-                compose_config([*overrides, f"experiment.resume={str(resume).lower()}"]), folder
-            )
-            st_train.finish(
-                {
-                    "eval": result.eval,
-                    "history": result.history,
-                    "frames": result.frames,
-                    "seconds": time.perf_counter() - t,
-                }
-            )
-        else:
-            log(f"[4/5] train {reward}: cached ({st_train.dir.name})")
+                log(f"[4/5] training MAPPO with reward={reward} ({budget.iterations} iterations)")
+                t = time.perf_counter()
+                folder = st_train.dir
+                folder.mkdir(parents=True, exist_ok=True)
+                # a killed training resumes from its checkpoint
+                resume = (folder / "checkpoint.pt").exists()
+                result = train(
+                    compose_config([*overrides, f"experiment.resume={str(resume).lower()}"]), folder
+                )
+                st_train.finish(
+                    {
+                        "eval": result.eval,
+                        "history": result.history,
+                        "frames": result.frames,
+                        "seconds": time.perf_counter() - t,
+                    }
+                )
+            else:
+                log(f"[4/5] train {reward}: cached ({st_train.dir.name})")
         runs[reward] = st_train.info()
         timings[f"train_{reward}"] = runs[reward]["seconds"]
 
     # 5. baselines ---------------------------------------------------------------------------
     cfg = compose_config([*common, "reward=ext"])
     st_base = Stage(cache, "baselines", _digest(common, version, source))
-    if not st_base.done:
-        t = time.perf_counter()
-        st_base.start()
-        log("[5/5] evaluating FixedTime and MaxPressure on the same protocol")
-        base = {
-            name: evaluate_controller(name, cfg, list(budget.eval_seeds))
-            for name in ("fixedtime", "maxpressure")
-        }
-        st_base.finish({"eval": base, "seconds": time.perf_counter() - t})
-    else:
-        log(f"[5/5] baselines: cached ({st_base.dir.name})")
+    with st_base.claim(log) as todo:
+        if todo:
+            t = time.perf_counter()
+            st_base.start()
+            log("[5/5] evaluating FixedTime and MaxPressure on the same protocol")
+            base = {
+                name: evaluate_controller(name, cfg, list(budget.eval_seeds))
+                for name in ("fixedtime", "maxpressure")
+            }
+            st_base.finish({"eval": base, "seconds": time.perf_counter() - t})
+        else:
+            log(f"[5/5] baselines: cached ({st_base.dir.name})")
     baselines = st_base.info()["eval"]
     timings["baselines"] = st_base.info()["seconds"]
 

@@ -12,7 +12,7 @@ from tiny_config import tiny_cfg
 
 from recipes.config import compose_config
 from recipes.mappo import train
-from recipes.pipeline import BUDGETS, PipelineError, run_pipeline, scorer_stages
+from recipes.pipeline import BUDGETS, PipelineError, StageLock, run_pipeline, scorer_stages
 
 
 @pytest.fixture(scope="module")
@@ -65,6 +65,44 @@ def test_scorer_stages_say_which_stages_they_computed(pipeline_run, tmp_path):
     assert stages.computed == ("scorer",)
     fresh = scorer_stages(tmp_path, budget="tiny", progress=False, log=lambda _: None)
     assert fresh.computed == ("collect", "label", "scorer")
+
+
+def test_a_stage_another_process_is_computing_is_waited_for_not_redone(pipeline_run, tmp_path):
+    """Two commands that need one new scorer share it: the later one waits on the stage's lock
+    (a real flock, in another process) and takes what the holder finished, computing nothing."""
+    import shutil
+    import subprocess
+    import sys
+
+    out, _, _ = pipeline_run
+    done = scorer_stages(out, budget="tiny", progress=False, log=lambda _: None)
+    folders = [done.buffer_path.parent, done.labels_path.parent, done.scorer_path.parent]
+    fresh = tmp_path / "fresh"
+    code = (
+        "from recipes.pipeline import scorer_stages; "
+        f"s = scorer_stages({str(fresh)!r}, budget='tiny', progress=False); "
+        "print('computed', list(s.computed), flush=True)"
+    )
+    with StageLock(fresh / "cache" / folders[0].name, "the test's collect", log=print):
+        proc = subprocess.Popen(
+            [sys.executable, "-u", "-c", code], stdout=subprocess.PIPE, text=True
+        )
+        lines = []
+        while not lines or not lines[-1].startswith("[wait]"):
+            line = proc.stdout.readline()
+            assert line, f"the other process ended before it waited: {lines}"
+            lines.append(line)
+        assert "collect stage" in lines[-1] and not (fresh / "cache" / folders[0].name).exists()
+        # meanwhile this process "finishes" the stages the other one needs
+        for folder in folders:
+            shutil.copytree(folder, fresh / "cache" / folder.name)
+    rest, _ = proc.communicate(timeout=300)
+    assert proc.returncode == 0, rest
+    assert rest.strip().splitlines()[-1] == "computed []"  # none of collect, label, scorer
+    assert "collecting records" not in rest and "[1/5] collect: cached" in rest
+    assert sorted(p.name for p in (fresh / "cache").iterdir()) == sorted(
+        [f.name for f in folders] + [f".{folders[0].name}.lock"]
+    )
 
 
 def test_other_code_collects_labels_and_fits_afresh(pipeline_run, tmp_path, monkeypatch):
