@@ -573,7 +573,9 @@ class Runner:
             seed=0,
             scorer_options=options,
             progress=self.progress,
-            log=lambda msg: None,
+            # the stages' own lines stay out of the suite's log, but not a wait on another
+            # process computing one of them (its StageLock), which can take minutes
+            log=lambda msg: self.log(msg) if msg.startswith("[wait]") else None,
         )
         label = f"{scenario} {options or 'default'} ({stages.scorer_path.parent.name})"
         # stages 1-3 are cached by the pipeline itself: their first computation's time is shown,

@@ -1003,6 +1003,37 @@ def test_a_stage_another_process_computes_is_waited_for_and_a_dead_ones_lock_is_
     assert (runner.cache / ".train-k1.lock").exists()
 
 
+def test_a_scorer_another_command_is_fitting_is_waited_for_and_says_so(quick, tmp_path):
+    """The suite's scorer stages take the pipeline's StageLock, and the suite's log says that
+    it waits (the stages' other lines stay out of it)."""
+    import shutil
+    import threading
+    import time
+
+    from recipes.pipeline import StageLock
+
+    out, _ = quick
+    done = paper_suite.Runner(out, "quick", log=lambda m: None).scorer("grid_3x4")
+    folders = [done.buffer_path.parent, done.labels_path.parent, done.scorer_path.parent]
+    logs: list[str] = []
+    runner = paper_suite.Runner(tmp_path / "out", "quick", log=logs.append)
+    cache = tmp_path / "out" / "pipeline" / "cache"
+    got: list = []
+    with StageLock(cache / folders[0].name, "another command's collect", log=print):
+        worker = threading.Thread(target=lambda: got.append(runner.scorer("grid_3x4")))
+        worker.start()
+        deadline = time.monotonic() + 120
+        while not logs:
+            assert worker.is_alive() and time.monotonic() < deadline
+            time.sleep(0.02)
+        assert logs[0].startswith("[wait] collect stage") and len(logs) == 1
+        for folder in folders:  # what the other command finished meanwhile
+            shutil.copytree(folder, cache / folder.name)
+    worker.join(timeout=120)
+    assert got and got[0].computed == () and runner.runs[-1].cached
+    assert got[0].scorer_path.read_bytes() == done.scorer_path.read_bytes()
+
+
 def test_a_killed_attempt_leaves_its_time_and_an_untimed_one_is_named(tmp_path):
     import signal
     import subprocess
