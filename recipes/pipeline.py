@@ -16,6 +16,8 @@ versus frames for both rewards) into the output folder and says where they went.
 cached under ``<out>/cache/`` by a hash of its inputs (and of the stages before it), the source
 of the code that runs them included (:func:`source_digest`), so a rerun skips work already done,
 a killed run resumes at the stage it was in, and a stage built by other code is never reused.
+Two runs at once that need the same stage share it: one computes it under its lock
+(:class:`StageLock`), the other waits, then takes it from the cache.
 """
 
 from __future__ import annotations
