@@ -531,17 +531,15 @@ class Runner:
 
     # -------------------------------------------------------------- cached stages
     def _cached(self, kind: str, name: str, key: str, compute) -> dict:
-        from recipes.pipeline import Stage, StageLock
+        from recipes.pipeline import Stage
 
         stage = Stage(self.cache, kind, key)
-        if stage.done:
-            return self._from_cache(stage, kind, name)
-        if self.peek and kind == "train":
+        if self.peek and kind == "train" and not stage.done:
             return {"eval": None, "history": None}
         # one process at a time per stage: two overlapping commands (e.g. two --plan lines run
         # at once that share a training) would otherwise both train into the same folder
-        with StageLock(stage.dir, f"{kind} {name}", self.log):
-            if stage.done:  # finished by the process this one waited for
+        with stage.claim(self.log, name=f"{kind} {name}") as todo:
+            if not todo:  # done before, or by the process this one waited for
                 return self._from_cache(stage, kind, name)
             self.log(f"[{kind}] {name}")
             stage.dir.mkdir(parents=True, exist_ok=True)

@@ -162,14 +162,15 @@ class Stage:
         return (self.dir / "done.json").exists()
 
     @contextlib.contextmanager
-    def claim(self, log: Callable[[str], Any] = print) -> Iterator[bool]:
+    def claim(self, log: Callable[[str], Any] = print, name: str | None = None) -> Iterator[bool]:
         """``with stage.claim() as todo:``: ``todo`` is True when this process is to compute
         the stage, under its :class:`StageLock` for the ``with`` block; False when it is done
-        (before, or by the process this one waited for): take it from the cache."""
+        (before, or by the process this one waited for): take it from the cache. ``name`` is
+        what a wait's log line calls the stage (default: ``<name> stage <key>``)."""
         if self.done:
             yield False
             return
-        with StageLock(self.dir, f"{self.name} stage {self.key}", log):
+        with StageLock(self.dir, name or f"{self.name} stage {self.key}", log):
             yield not self.done
 
     def start(self) -> Path:
