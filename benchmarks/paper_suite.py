@@ -71,7 +71,8 @@ where the stored ones are not reproduced (the rest is still checked; a stored ro
 this run did not make stays; the results name the rows replaced and those kept).
 
 ``--methods 'Advanced-CoLight' 'MAPPO c2t'`` trains only those methods of the main and scale
-suites (the controllers always run); ``--from-cache`` trains nothing, and the main, scale, curves
+suites, ``--suite ablation --methods 'no mask'`` only that arm of the ablation (the controllers
+always run); ``--from-cache`` trains nothing, and the main, scale, curves
 and ablation tables hold the trainings the cache has (each row with the seeds found), e.g. those
 run by separate processes through :class:`Runner`; both combine with ``--combine-with``.
 
@@ -172,6 +173,12 @@ ABLATIONS = {
     "no norm": ["reward=c2t_no_norm"],
     "constant lambda": ["reward=c2t_const_lambda"],
     "no mask + no norm": ["reward=c2t_no_mask", "reward.normalize=false", "reward.clip=null"],
+}
+#: What ``--methods`` picks from in each suite that takes it: its trained rows' labels.
+METHODS_OF = {
+    "main": MAIN_METHODS,
+    "scale": SCALE_METHODS,
+    "ablation": ("MAPPO ext", *ABLATIONS),
 }
 #: The caption ablation's scorers: label -> ScorerConfig options (None: the default scorer).
 CAPTION_ARMS = {
@@ -470,8 +477,8 @@ class Runner:
     main_scenarios: tuple[str, ...] | None = None  # in place of the budget's main scenarios
     scale_scenarios: tuple[str, ...] | None = None  # in place of the budget's scale scenarios
     ablation_scenario: str | None = None  # in place of the budget's ablation scenario
-    # the main and scale suites' trained methods to run (labels of MAIN_METHODS or
-    # SCALE_METHODS; None: all); the seed-free controllers always run
+    # the main and scale suites' trained methods and the ablation's arms to run (labels of
+    # METHODS_OF; None: all); the seed-free controllers always run
     methods: tuple[str, ...] | None = None
     # take trainings from the cache only: one not there has None for its eval and history
     # (how --combine-with finds which stored runs this code has also run)
@@ -512,8 +519,8 @@ class Runner:
         self._policies: dict[str, Any] = {}
 
     def wants(self, method: str) -> bool:
-        """Whether this run trains ``method`` (a label of :data:`MAIN_METHODS` or
-        :data:`SCALE_METHODS`; the DQN ones only where ``recipes.dqn`` runs)."""
+        """Whether this run trains ``method`` (a label of :data:`METHODS_OF`: a main or scale
+        method or an ablation arm; the DQN ones only where ``recipes.dqn`` runs)."""
         if (method in RL_BASELINES or method in RL_C2T) and not _dqn_available(self):
             return False
         return self.methods is None or method in self.methods
@@ -1242,9 +1249,10 @@ def _ablation_arms(r: Runner, scenario: str) -> dict[str, list[str]]:
 
 
 def rows_ablation(r: Runner, seeds: tuple[int, ...]) -> list[dict]:
-    """The ablation's rows, ``{scenario, arm, runs, seeds}``: ``runs`` one evaluation per seed."""
+    """The ablation's rows, ``{scenario, arm, runs, seeds}``: ``runs`` one evaluation per seed
+    (the arms :meth:`Runner.wants`, in the figure's order)."""
     scenario = r.scenarios.ablation
-    arms = _ablation_arms(r, scenario)
+    arms = {label: over for label, over in _ablation_arms(r, scenario).items() if r.wants(label)}
     return [
         {
             "scenario": scenario,
@@ -1999,19 +2007,27 @@ def _checked_options(
                 f"{', '.join(known)} (`python -m c2t_env scenarios`)"
             )
     if methods is not None:
-        known_methods = list(dict.fromkeys((*MAIN_METHODS, *SCALE_METHODS)))
+        known_methods = list(dict.fromkeys(m for ms in METHODS_OF.values() for m in ms))
         unknown = [m for m in methods if m not in known_methods]
         if unknown:
             raise SuiteError(
                 f"--methods: unknown {', '.join(unknown)}; expected any of "
                 f"{', '.join(known_methods)} (the controllers always run)"
             )
-        other = [s for s in suites if s not in ("main", "scale")]
+        other = [s for s in suites if s not in METHODS_OF]
         if other:
             raise SuiteError(
-                f"--methods picks the main and scale suites' methods; the {', '.join(other)} "
-                f"suite{'s' if len(other) > 1 else ''} would still train their own"
+                "--methods picks the main and scale suites' methods and the ablation's arms; "
+                f"the {', '.join(other)} suite{'s' if len(other) > 1 else ''} would still train "
+                "their own"
             )
+        for m in methods:
+            where = [s for s, ms in METHODS_OF.items() if m in ms]
+            if not any(s in suites for s in where):
+                raise SuiteError(
+                    f"--methods {m!r} is a row of --suite {' or '.join(where)} only; "
+                    f"--suite {' '.join(suites)} does not train it"
+                )
         dqn = [m for m in methods if m in RL_BASELINES or m in RL_C2T]
         if dqn and not rl_baselines:
             raise SuiteError(f"--methods {', '.join(dqn)} are RL baselines: drop --no-rl-baselines")
@@ -2353,10 +2369,11 @@ def plan_suites(
     against this code when the tables are written, not here), unless ``replace_stored`` names
     its method (this run's rows replace those). Each comes with the suites that
     need it, a ``paper_suite.py`` command line that trains it in a process of its own
-    (``--no-write``; the main and scale suites' by method, scenario and seed, the others' by
-    suite and seed, with what else of that seed the cache lacks) and its wall time estimated
-    from the cache's finished runs alike (:func:`estimate_wall`). Any suite (``all``: every
-    one, :data:`PLANNABLE`); ``combine_with`` applies to the :data:`COMBINABLE` ones."""
+    (``--no-write``; the main and scale suites' by method, scenario and seed, the ablation's by
+    arm and seed, the others' by suite and seed, with what else of that seed the cache lacks)
+    and its wall time estimated from the cache's finished runs alike (:func:`estimate_wall`).
+    Any suite (``all``: every one, :data:`PLANNABLE`); ``combine_with`` applies to the
+    :data:`COMBINABLE` ones."""
     if "all" in suites:
         suites = [s for s in SUITES if s in PLANNABLE]
     suites, runner = _suite_runner(
@@ -2412,11 +2429,13 @@ def plan_suites(
                 f"{base} --suite {suite} --{suite}-scenarios {place} --seeds {seed} "
                 f"--methods '{label}' --no-write"
             )
-        else:  # the ablation's (and the others'): that seed's arms the cache lacks
-            where = ""
-            if suite == "ablation" and ablation_scenario:
-                where = f" --ablation-scenario {ablation_scenario}"
-            run.command = f"{base} --suite {suite}{where} --seeds {seed} --no-write"
+        elif suite == "ablation":  # one arm's training
+            where = f" --ablation-scenario {ablation_scenario}" if ablation_scenario else ""
+            run.command = (
+                f"{base} --suite ablation{where} --seeds {seed} --methods '{row[0]}' --no-write"
+            )
+        else:  # the others': that seed's trainings the cache lacks
+            run.command = f"{base} --suite {suite} --seeds {seed} --no-write"
         kept.append(run)
     return kept
 
@@ -2658,7 +2677,7 @@ def _print_plan(args: argparse.Namespace, common: dict) -> int:
                 [args.ablation_scenario] if args.ablation_scenario else None,
                 ("ablation",),
             ),
-            ("--methods", args.methods, ("main", "scale")),
+            ("--methods", args.methods, tuple(METHODS_OF)),
         ):
             out += [flag, *value] if value and any(s in where for s in which) else []
         out += ["--no-rl-baselines"] if args.no_rl_baselines else []
@@ -2739,8 +2758,10 @@ def main(argv: list[str] | None = None) -> int:
         nargs="+",
         metavar="METHOD",
         help="train only these methods of the main and scale suites (quote the labels: "
-        f"{', '.join(repr(m) for m in dict.fromkeys((*MAIN_METHODS, *SCALE_METHODS)))}); the "
-        "controllers always run; with --combine-with the stored rows of the other methods stay",
+        f"{', '.join(repr(m) for m in dict.fromkeys((*MAIN_METHODS, *SCALE_METHODS)))}) and "
+        f"these arms of the ablation ({', '.join(repr(m) for m in ABLATIONS)}, 'MAPPO ext'); "
+        "the controllers always run; with --combine-with the stored rows of the other methods "
+        "stay",
     )
     parser.add_argument(
         "--from-cache",

@@ -581,6 +581,10 @@ def test_bad_methods_and_from_cache_are_named(tmp_path):
         run(methods=("PPO",))
     with pytest.raises(paper_suite.SuiteError, match="the curves suite would still train"):
         run(suites=["main", "curves"], methods=("MAPPO ext",))
+    with pytest.raises(paper_suite.SuiteError, match="'no mask' is a row of --suite ablation only"):
+        run(methods=("no mask",))
+    with pytest.raises(paper_suite.SuiteError, match="'CoLight' is a row of --suite main only"):
+        run(suites=["ablation"], methods=("CoLight",))
     with pytest.raises(paper_suite.SuiteError, match="drop --no-rl-baselines"):
         run(methods=("CoLight",), rl_baselines=False)
     with pytest.raises(paper_suite.SuiteError, match="not stress"):
@@ -719,8 +723,16 @@ def test_plan_lists_the_trainings_the_cache_lacks_and_a_command_trains_one(plann
     # seed 0's run of the same recipe, algorithm and scenario is the estimate
     assert ext.estimate is not None and ext.basis >= 1 and ext.basis_here
     assert "--main-scenarios grid_3x4 --seeds 5 --methods 'MAPPO ext' --no-write" in ext.command
-    arm = next(run for run in plan if run.suites == ["ablation"])
-    assert arm.command.endswith("--suite ablation --seeds 5 --no-write")
+    # an ablation arm's command names the arm: one training each (``--jobs``-like balance)
+    arms = [run for run in plan if run.suites == ["ablation"]]
+    assert sorted(run.rows[0][1][0] for run in arms) == sorted(
+        a for a in paper_suite.ABLATIONS if a != "C2T (full)"
+    )
+    for arm in arms:
+        assert arm.command.endswith(
+            f"--suite ablation --seeds 5 --methods '{arm.rows[0][1][0]}' --no-write"
+        )
+    assert len({run.command for run in plan}) == len(plan)
 
     text = paper_suite.render_plan(plan, "python benchmarks/paper_suite.py ... --from-cache")
     assert f"{len(plan)} trainings missing; about" in text and text.count(ext.command) == 1
@@ -735,6 +747,14 @@ def test_plan_lists_the_trainings_the_cache_lacks_and_a_command_trains_one(plann
         ["main", "curves", "ablation"], budget="quick", out=out, seeds=(0, 5)
     )
     assert {run.key for run in again} == {run.key for run in plan} - {ext.key}
+    # so does an ablation arm's: that arm's training alone
+    arm = next(run for run in arms if run.rows[0][1][0] == "no mask")
+    assert paper_suite.main(shlex.split(arm.command)[2:]) == 0
+    assert len(trainings()) == len(before) + 2
+    again = paper_suite.plan_suites(
+        ["main", "curves", "ablation"], budget="quick", out=out, seeds=(0, 5)
+    )
+    assert {run.key for run in again} == {run.key for run in plan} - {ext.key, arm.key}
 
 
 def test_plan_leaves_out_what_a_stored_run_holds(stored, planned):
