@@ -173,6 +173,31 @@ class Stage:
         with StageLock(self.dir, name or f"{self.name} stage {self.key}", log):
             yield not self.done
 
+    def compute(
+        self,
+        fn: Callable[[Path], dict],
+        cached_line: str,
+        log: Callable[[str], Any] = print,
+        fresh: bool = True,
+    ) -> bool:
+        """Compute the stage unless it is done (under :meth:`claim`): ``fn(folder)`` writes its
+        outputs into the stage's folder (cleared first; kept, for a resume, with ``fresh``
+        False) and returns what :meth:`finish` records, with its wall time added as
+        ``seconds``. A done stage logs ``cached_line`` and its folder's name instead. True when
+        this process computed it."""
+        with self.claim(log) as todo:
+            if not todo:
+                log(f"{cached_line} ({self.dir.name})")
+                return False
+            t = time.perf_counter()
+            if fresh:
+                self.start()
+            else:
+                self.dir.mkdir(parents=True, exist_ok=True)
+            info = fn(self.dir)
+            self.finish({**info, "seconds": time.perf_counter() - t})
+        return True
+
     def start(self) -> Path:
         """A clean folder for a (re)run of the stage."""
         if self.dir.exists():
@@ -259,32 +284,30 @@ def scorer_stages(
         "collect",
         _digest("collect", scenario, asdict(budget), seed, version, RECORD_INSTANT, source),
     )
-    with st_collect.claim(log) as todo:
-        if todo:
-            computed.append("collect")
-            t = time.perf_counter()
-            folder = st_collect.start()
-            log(f"[1/5] collecting records on {scenario}: {', '.join(budget.collect_controllers)}")
-            # the records at the training env's decision points, as the reward wrapper sees them
-            env = compose_config([f"env.scenario={scenario}"]).env
-            options = {k: v for k, v in env_options(env).items() if k not in ("horizon", "dt")}
-            buffers = [
-                collect(
-                    scenario,
-                    ctl,
-                    episodes=1,
-                    seed=seed + k,
-                    seconds=budget.seconds,
-                    dt=env.dt,
-                    env_options=options,
-                )
-                for k, ctl in enumerate(budget.collect_controllers)
-            ]
-            buffer = ObservationBuffer.concatenate(buffers)
-            buffer.save(folder / "buffer.npz")
-            st_collect.finish({"records": len(buffer.records), "seconds": time.perf_counter() - t})
-        else:
-            log(f"[1/5] collect: cached ({st_collect.dir.name})")
+
+    def collect_records(folder: Path) -> dict:
+        log(f"[1/5] collecting records on {scenario}: {', '.join(budget.collect_controllers)}")
+        # the records at the training env's decision points, as the reward wrapper sees them
+        env = compose_config([f"env.scenario={scenario}"]).env
+        options = {k: v for k, v in env_options(env).items() if k not in ("horizon", "dt")}
+        buffers = [
+            collect(
+                scenario,
+                ctl,
+                episodes=1,
+                seed=seed + k,
+                seconds=budget.seconds,
+                dt=env.dt,
+                env_options=options,
+            )
+            for k, ctl in enumerate(budget.collect_controllers)
+        ]
+        buffer = ObservationBuffer.concatenate(buffers)
+        buffer.save(folder / "buffer.npz")
+        return {"records": len(buffer.records)}
+
+    if st_collect.compute(collect_records, "[1/5] collect: cached", log):
+        computed.append("collect")
     buffer = ObservationBuffer.load(st_collect.dir / "buffer.npz")
     timings["collect"] = st_collect.info()["seconds"]
 
@@ -303,34 +326,29 @@ def scorer_stages(
             the_prompt.sha256,
         ),
     )
-    with st_label.claim(log) as todo:
-        if todo:
-            computed.append("label")
-            t = time.perf_counter()
-            folder = st_label.start()
-            log(f"[2/5] labelling {budget.n_pairs} caption pairs with the {judge} judge ({prompt})")
-            pairs = sample_pairs(buffer, budget.n_pairs, pair_cfg, seed=seed)
-            # the label store lives beside the cache so that a rerun never asks a judge twice
-            labels = label_pairs(
-                buffer,
-                pairs,
-                the_judge,
-                the_prompt,
-                LabelStore(out / "labels.sqlite"),
-                progress=progress,
-            )
-            labels.save(folder / "labels.npz")
-            stats = labels.stats
-            st_label.finish(
-                {
-                    "pairs": len(pairs.a),
-                    "decisive": len(labels.a_idx),
-                    "stats": asdict(stats) if stats is not None else {},
-                    "seconds": time.perf_counter() - t,
-                }
-            )
-        else:
-            log(f"[2/5] label: cached ({st_label.dir.name})")
+
+    def label(folder: Path) -> dict:
+        log(f"[2/5] labelling {budget.n_pairs} caption pairs with the {judge} judge ({prompt})")
+        pairs = sample_pairs(buffer, budget.n_pairs, pair_cfg, seed=seed)
+        # the label store lives beside the cache so that a rerun never asks a judge twice
+        labels = label_pairs(
+            buffer,
+            pairs,
+            the_judge,
+            the_prompt,
+            LabelStore(out / "labels.sqlite"),
+            progress=progress,
+        )
+        labels.save(folder / "labels.npz")
+        stats = labels.stats
+        return {
+            "pairs": len(pairs.a),
+            "decisive": len(labels.a_idx),
+            "stats": asdict(stats) if stats is not None else {},
+        }
+
+    if st_label.compute(label, "[2/5] label: cached", log):
+        computed.append("label")
     labels = LabelSet.load(st_label.dir / "labels.npz")
     timings["label"] = st_label.info()["seconds"]
     if len(labels.a_idx) < 10:
@@ -346,17 +364,15 @@ def scorer_stages(
     except TypeError as exc:
         raise PipelineError(f"scorer_options: {exc}") from None
     st_scorer = Stage(cache, "scorer", _digest(st_label.key, scorer_cfg.to_dict()))
-    with st_scorer.claim(log) as todo:
-        if todo:
-            computed.append("scorer")
-            t = time.perf_counter()
-            folder = st_scorer.start()
-            log(f"[3/5] fitting the Bradley-Terry scorer on {len(labels.a_idx)} decisive labels")
-            result = fit_labels(buffer, labels, scorer_cfg)
-            result.scorer.save(folder / "scorer.pt")
-            st_scorer.finish({"metrics": result.metrics, "seconds": time.perf_counter() - t})
-        else:
-            log(f"[3/5] scorer: cached ({st_scorer.dir.name})")
+
+    def fit(folder: Path) -> dict:
+        log(f"[3/5] fitting the Bradley-Terry scorer on {len(labels.a_idx)} decisive labels")
+        result = fit_labels(buffer, labels, scorer_cfg)
+        result.scorer.save(folder / "scorer.pt")
+        return {"metrics": result.metrics}
+
+    if st_scorer.compute(fit, "[3/5] scorer: cached", log):
+        computed.append("scorer")
     scorer_path = st_scorer.dir / "scorer.pt"
     timings["scorer"] = st_scorer.info()["seconds"]
 
@@ -453,47 +469,32 @@ def run_pipeline(
                 source,
             ),
         )
-        with st_train.claim(log) as todo:
-            if todo:
-                from recipes.mappo import train
 
-                log(f"[4/5] training MAPPO with reward={reward} ({budget.iterations} iterations)")
-                t = time.perf_counter()
-                folder = st_train.dir
-                folder.mkdir(parents=True, exist_ok=True)
-                # a killed training resumes from its checkpoint
-                resume = (folder / "checkpoint.pt").exists()
-                result = train(
-                    compose_config([*overrides, f"experiment.resume={str(resume).lower()}"]), folder
-                )
-                st_train.finish(
-                    {
-                        "eval": result.eval,
-                        "history": result.history,
-                        "frames": result.frames,
-                        "seconds": time.perf_counter() - t,
-                    }
-                )
-            else:
-                log(f"[4/5] train {reward}: cached ({st_train.dir.name})")
+        def train_mappo(folder: Path, reward: str = reward, overrides: list = overrides) -> dict:
+            from recipes.mappo import train
+
+            log(f"[4/5] training MAPPO with reward={reward} ({budget.iterations} iterations)")
+            # a killed training resumes from its checkpoint
+            resume = (folder / "checkpoint.pt").exists()
+            result = train(
+                compose_config([*overrides, f"experiment.resume={str(resume).lower()}"]), folder
+            )
+            return {"eval": result.eval, "history": result.history, "frames": result.frames}
+
+        st_train.compute(train_mappo, f"[4/5] train {reward}: cached", log, fresh=False)
         runs[reward] = st_train.info()
         timings[f"train_{reward}"] = runs[reward]["seconds"]
 
     # 5. baselines ---------------------------------------------------------------------------
     cfg = compose_config([*common, "reward=ext"])
     st_base = Stage(cache, "baselines", _digest(common, version, source))
-    with st_base.claim(log) as todo:
-        if todo:
-            t = time.perf_counter()
-            st_base.start()
-            log("[5/5] evaluating FixedTime and MaxPressure on the same protocol")
-            base = {
-                name: evaluate_controller(name, cfg, list(budget.eval_seeds))
-                for name in ("fixedtime", "maxpressure")
-            }
-            st_base.finish({"eval": base, "seconds": time.perf_counter() - t})
-        else:
-            log(f"[5/5] baselines: cached ({st_base.dir.name})")
+
+    def evaluate_baselines(folder: Path) -> dict:
+        log("[5/5] evaluating FixedTime and MaxPressure on the same protocol")
+        names = ("fixedtime", "maxpressure")
+        return {"eval": {n: evaluate_controller(n, cfg, list(budget.eval_seeds)) for n in names}}
+
+    st_base.compute(evaluate_baselines, "[5/5] baselines: cached", log)
     baselines = st_base.info()["eval"]
     timings["baselines"] = st_base.info()["seconds"]
 
