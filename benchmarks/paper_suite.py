@@ -174,12 +174,6 @@ ABLATIONS = {
     "constant lambda": ["reward=c2t_const_lambda"],
     "no mask + no norm": ["reward=c2t_no_mask", "reward.normalize=false", "reward.clip=null"],
 }
-#: What ``--methods`` picks from in each suite that takes it: its trained rows' labels.
-METHODS_OF = {
-    "main": MAIN_METHODS,
-    "scale": SCALE_METHODS,
-    "ablation": ("MAPPO ext", *ABLATIONS),
-}
 #: The caption ablation's scorers: label -> ScorerConfig options (None: the default scorer).
 CAPTION_ARMS = {
     "Numeric-only": {"variant": "numeric_only"},
@@ -187,6 +181,22 @@ CAPTION_ARMS = {
     "Fusion": {"variant": "fusion"},
     "Shuffled / No-units": {"variant": "fusion", "caption_variant": "shuffled_no_units"},
     "C2T (full)": None,
+}
+#: The transfer suite's arms, in its table's order (their rewards: :func:`_transfer_arms`).
+TRANSFER_ARMS = (
+    "ext-only",
+    "C2T zero-shot",
+    "C2T target scorer",
+    "C2T (1% prefs)",
+    "Fusion (50/50)",
+)
+#: What ``--methods`` picks from in each suite that takes it: its trained rows' labels.
+METHODS_OF = {
+    "main": MAIN_METHODS,
+    "scale": SCALE_METHODS,
+    "ablation": ("MAPPO ext", *ABLATIONS),
+    "transfer": TRANSFER_ARMS,
+    "captions": tuple(CAPTION_ARMS),
 }
 
 # The paper's numbers (../shared/spec/c2t-paper.tex), by table.
@@ -520,7 +530,8 @@ class Runner:
 
     def wants(self, method: str) -> bool:
         """Whether this run trains ``method`` (a label of :data:`METHODS_OF`: a main or scale
-        method or an ablation arm; the DQN ones only where ``recipes.dqn`` runs)."""
+        method, an ablation, transfer or captions arm; the DQN ones only where ``recipes.dqn``
+        runs)."""
         if (method in RL_BASELINES or method in RL_C2T) and not _dqn_available(self):
             return False
         return self.methods is None or method in self.methods
@@ -940,14 +951,15 @@ def _transfer_arms(r: Runner) -> tuple[Any, dict[str, list[str]]]:
     source, target = r.scenarios.transfer
     src = r.scorer(source)
     tgt = r.scorer(target)
-    arms: dict[str, list[str]] = {
-        "ext-only": ["reward=ext"],
-        "C2T zero-shot": _c2t(src),
-        "C2T target scorer": _c2t(tgt),
-        "C2T (1% prefs)": _fine_tuned(r, src, tgt),
-        "Fusion (50/50)": _fusion(src, tgt),
+    make = {
+        "ext-only": lambda: ["reward=ext"],
+        "C2T zero-shot": lambda: _c2t(src),
+        "C2T target scorer": lambda: _c2t(tgt),
+        "C2T (1% prefs)": lambda: _fine_tuned(r, src, tgt),
+        "Fusion (50/50)": lambda: _fusion(src, tgt),
     }
-    return tgt, arms
+    # the arms :meth:`Runner.wants` (the fine-tune computed only for its own)
+    return tgt, {label: arm() for label, arm in make.items() if r.wants(label)}
 
 
 def trainings_transfer(
@@ -970,8 +982,13 @@ def suite_transfer(r: Runner, seeds: tuple[int, ...]) -> SuiteResult:
     trained = trainings_transfer(r, seeds, arms)
     threshold = r.controller("maxpressure", target)["att"]
     # the stricter one: what ext-only reaches with the whole budget (mean over seeds), so the
-    # column reads "frames to match ext-only's final ATT" (MaxPressure's is passed early)
-    strict = mean_std([run["eval"].get("att") for run in trained["ext-only"]])[0]
+    # column reads "frames to match ext-only's final ATT" (MaxPressure's is passed early);
+    # None where --methods leaves ext-only out
+    strict = (
+        mean_std([run["eval"].get("att") for run in trained["ext-only"]])[0]
+        if "ext-only" in trained
+        else None
+    )
     agreement = transfer_agreement(tgt, arms, r.budget.transfer_fraction)
     header = [
         "method",
@@ -994,7 +1011,9 @@ def suite_transfer(r: Runner, seeds: tuple[int, ...]) -> SuiteResult:
     for label, runs in trained.items():
         v = _rows_mean([run["eval"] for run in runs])
         reach = [frames_to_reach(run["history"], threshold) for run in runs]
-        reach_strict = [frames_to_reach(run["history"], strict) for run in runs]
+        reach_strict = [
+            None if strict is None else frames_to_reach(run["history"], strict) for run in runs
+        ]
         paper = PAPER_TRANSFER.get(label)
         body.append(
             [
@@ -1003,7 +1022,7 @@ def suite_transfer(r: Runner, seeds: tuple[int, ...]) -> SuiteResult:
                 _cell(v["aql"]),
                 _cell(v["awt"]),
                 steps(reach),
-                steps(reach_strict),
+                "n/a (ext-only not run)" if strict is None else steps(reach_strict),
                 _agreement_cell(agreement.get(label)),
                 " / ".join(_paper(x) for x in paper) if paper else "",
             ]
@@ -1022,8 +1041,9 @@ def suite_transfer(r: Runner, seeds: tuple[int, ...]) -> SuiteResult:
         f"fine-tuned on {r.budget.transfer_fraction:g} of the target's decisive labels; fusion: "
         f"0.5 source + 0.5 target scorer. Threshold: MaxPressure's ATT on {target}, "
         f"{threshold:.1f} s (evaluated every {r.budget.eval_every} iterations); ext-only's ATT: "
-        f"its final ATT, the mean over seeds ({strict:.1f} s). Frames: the mean over the seeds "
-        "that reached it. Target AUC / "
+        "its final ATT, the mean over seeds"
+        f"{' (not run: --methods)' if strict is None else f' ({strict:.1f} s)'}. Frames: the "
+        "mean over the seeds that reached it. Target AUC / "
         f"Spearman: each arm's scorer on the {target} pairs held out of the target scorer's fit "
         f"and of the fine-tune ({_held_out_size(agreement)} pairs, rubric labels)."
     ]
@@ -1283,8 +1303,8 @@ def suite_captions(r: Runner, seeds: tuple[int, ...]) -> SuiteResult:
     header = ["model", "AUC", "Spearman", "ATT (s)", "AWT (s)", "paper AUC/Spearman/ATT/AWT"]
     body, rows = [], []
     trained = trainings_captions(r, seeds)
-    for label, options in CAPTION_ARMS.items():
-        scorer, trainings = trained[label]
+    for label, (scorer, trainings) in trained.items():
+        options = CAPTION_ARMS[label]
         runs = [run["eval"] for run in trainings]
         v = _rows_mean(runs, ("att", "awt"))
         auc, rho = scorer.metrics.get("val_auc"), scorer.metrics.get("val_spearman")
@@ -1310,11 +1330,13 @@ def suite_captions(r: Runner, seeds: tuple[int, ...]) -> SuiteResult:
 
 
 def trainings_captions(r: Runner, seeds: tuple[int, ...]) -> dict[str, tuple[Any, list[dict]]]:
-    """The caption ablation's trainings (the C2T reward with each arm's scorer):
-    arm -> (its scorer stages, a run per seed)."""
+    """The caption ablation's trainings (the C2T reward with each arm's scorer): arm -> (its
+    scorer stages, a run per seed), for the arms :meth:`Runner.wants`."""
     scenario = r.scenarios.captions
     out = {}
     for label, options in CAPTION_ARMS.items():
+        if not r.wants(label):
+            continue
         scorer = r.scorer(scenario, options)
         runs = [r.train(scenario, s, _c2t(scorer), rows=((label,),)) for s in seeds]
         out[label] = (scorer, runs)
@@ -2017,7 +2039,8 @@ def _checked_options(
         other = [s for s in suites if s not in METHODS_OF]
         if other:
             raise SuiteError(
-                "--methods picks the main and scale suites' methods and the ablation's arms; "
+                "--methods picks the main and scale suites' methods and the ablation's, "
+                "transfer's and captions' arms; "
                 f"the {', '.join(other)} suite{'s' if len(other) > 1 else ''} would still train "
                 "their own"
             )
@@ -2369,8 +2392,9 @@ def plan_suites(
     against this code when the tables are written, not here), unless ``replace_stored`` names
     its method (this run's rows replace those). Each comes with the suites that
     need it, a ``paper_suite.py`` command line that trains it in a process of its own
-    (``--no-write``; the main and scale suites' by method, scenario and seed, the ablation's by
-    arm and seed, the others' by suite and seed, with what else of that seed the cache lacks)
+    (``--no-write``; the main and scale suites' by method, scenario and seed, the ablation's,
+    transfer's and captions' by arm and seed, the stress suite's by seed, with what else of that
+    seed the cache lacks)
     and its wall time estimated from the cache's finished runs alike (:func:`estimate_wall`).
     Any suite (``all``: every one, :data:`PLANNABLE`); ``combine_with`` applies to the
     :data:`COMBINABLE` ones."""
@@ -2429,12 +2453,16 @@ def plan_suites(
                 f"{base} --suite {suite} --{suite}-scenarios {place} --seeds {seed} "
                 f"--methods '{label}' --no-write"
             )
-        elif suite == "ablation":  # one arm's training
-            where = f" --ablation-scenario {ablation_scenario}" if ablation_scenario else ""
-            run.command = (
-                f"{base} --suite ablation{where} --seeds {seed} --methods '{row[0]}' --no-write"
+        elif suite in ("ablation", "transfer", "captions"):  # one arm's training
+            where = (
+                f" --ablation-scenario {ablation_scenario}"
+                if ablation_scenario and suite == "ablation"
+                else ""
             )
-        else:  # the others': that seed's trainings the cache lacks
+            run.command = (
+                f"{base} --suite {suite}{where} --seeds {seed} --methods '{row[0]}' --no-write"
+            )
+        else:  # the stress suite's: that seed's trainings the cache lacks
             run.command = f"{base} --suite {suite} --seeds {seed} --no-write"
         kept.append(run)
     return kept
@@ -2758,8 +2786,12 @@ def main(argv: list[str] | None = None) -> int:
         nargs="+",
         metavar="METHOD",
         help="train only these methods of the main and scale suites (quote the labels: "
-        f"{', '.join(repr(m) for m in dict.fromkeys((*MAIN_METHODS, *SCALE_METHODS)))}) and "
-        f"these arms of the ablation ({', '.join(repr(m) for m in ABLATIONS)}, 'MAPPO ext'); "
+        f"{', '.join(repr(m) for m in dict.fromkeys((*MAIN_METHODS, *SCALE_METHODS)))}), "
+        f"these arms of the ablation ({', '.join(repr(m) for m in ABLATIONS)}, 'MAPPO ext'), "
+        # argparse %-formats the help: the "1%" of an arm's label doubled
+        f"of the transfer ({', '.join(repr(m).replace('%', '%%') for m in TRANSFER_ARMS)}) and "
+        "of the captions "
+        f"({', '.join(repr(m) for m in CAPTION_ARMS)}); a table then has the rows picked; "
         "the controllers always run; with --combine-with the stored rows of the other methods "
         "stay",
     )

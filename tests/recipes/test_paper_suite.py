@@ -224,6 +224,19 @@ def test_bad_suite_and_budget_are_named():
         paper_suite.run_suites(["ablation"], budget="quick", out="unused", ablation_scenario="j9")
 
 
+def test_help_names_every_method_methods_picks(capsys, monkeypatch):
+    """``--help`` prints (argparse %-formats it: a label's "%" must not break it) and names
+    every label of every suite that ``--methods`` takes."""
+    monkeypatch.setenv("COLUMNS", "100000")  # no wrapping (it may break at a label's hyphen)
+    with pytest.raises(SystemExit) as done:
+        paper_suite.main(["--help"])
+    assert done.value.code == 0
+    said = capsys.readouterr().out
+    for labels in paper_suite.METHODS_OF.values():
+        for label in labels:
+            assert repr(label) in said
+
+
 def test_scale_scenarios_replace_the_budgets(tmp_path):
     runner = paper_suite.Runner(tmp_path, "paper", scale_scenarios=("newyork_16x3",))
     assert runner.scenarios.scale == ("newyork_16x3",)
@@ -585,6 +598,10 @@ def test_bad_methods_and_from_cache_are_named(tmp_path):
         run(methods=("no mask",))
     with pytest.raises(paper_suite.SuiteError, match="'CoLight' is a row of --suite main only"):
         run(suites=["ablation"], methods=("CoLight",))
+    with pytest.raises(
+        paper_suite.SuiteError, match="'Fusion \\(50/50\\)' is a row of --suite transfer only"
+    ):
+        run(suites=["captions"], methods=("Fusion (50/50)",))
     with pytest.raises(paper_suite.SuiteError, match="drop --no-rl-baselines"):
         run(methods=("CoLight",), rl_baselines=False)
     with pytest.raises(paper_suite.SuiteError, match="not stress"):
@@ -708,7 +725,11 @@ def test_plan_lists_the_trainings_the_cache_lacks_and_a_command_trains_one(plann
         "Caption-only",
         "Shuffled / No-units",
     }
-    assert all(run.command.endswith("--suite captions --seeds 0 --no-write") for run in captions)
+    # one command per arm (``--jobs`` spreads them over the cores), as for the transfer's
+    for run in [run for run in every if run.suites[0] in ("captions", "transfer")]:
+        suite, (arm, *_) = run.rows[0]
+        assert run.command.endswith(f"--suite {suite} --seeds 0 --methods '{arm}' --no-write")
+    assert len({run.command for run in every}) == len(every)
     plan = paper_suite.plan_suites(
         ["main", "curves", "ablation"], budget="quick", out=out, seeds=(0, 5)
     )
@@ -1108,6 +1129,35 @@ def test_plan_and_jobs_take_the_transfer_stress_and_caption_suites(quick, capsys
     trained = [row for row in rows if row["method"].startswith("MAPPO")]
     assert trained and all(len(row["runs"]) == 2 for row in trained)
     assert all("att" in run for row in trained for run in row["runs"])
+
+
+def test_methods_pick_the_transfer_and_caption_arms(quick):
+    """``--methods`` picks the transfer's and captions' arms as it does the ablation's: their
+    tables hold those rows alone, the same as the whole suites' (every training cached, so
+    nothing trains), and the transfer says that its ext-only column was not run. (In the
+    fixture's own folder: a training's key holds its scorer's path, so a copy would retrain.)"""
+    out = quick[0]
+    before = sorted((out / "cache").iterdir())
+    picked = paper_suite.run_suites(
+        ["transfer", "captions"],
+        budget="quick",
+        out=out,
+        seeds=(0,),
+        methods=("C2T zero-shot", "Fusion (50/50)", "Numeric-only"),
+        write=False,
+        log=lambda m: None,
+    )
+    assert sorted((out / "cache").iterdir()) == before  # nothing trained
+    table, whole = picked["transfer"].tables[1], quick[1]["transfer"].tables[1]
+    assert _column(table, 0) == ["C2T zero-shot", "Fusion (50/50)"]
+    assert set(_column(table, 5)) == {"n/a (ext-only not run)"}
+    assert "not run: --methods" in picked["transfer"].tables[0][0]
+    at = [_column(whole, 0).index(arm) for arm in _column(table, 0)]
+    for k in (1, 2, 3, 4, 6):  # ATT, AQL, AWT, frames to the threshold, target agreement
+        assert _column(table, k) == [_column(whole, k)[i] for i in at]
+    table, whole = picked["captions"].tables[1], quick[1]["captions"].tables[1]
+    assert _column(table, 0) == ["Numeric-only"]
+    assert table[2] == next(line for line in whole if line.startswith("| Numeric-only |"))
 
 
 def test_the_results_name_the_cpu_model(tmp_path):
