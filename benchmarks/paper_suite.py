@@ -45,10 +45,11 @@ process is computing waits for it and takes its result.
 Outputs: ``--out``/<suite>.md and .json, figures as PNG beside them; with ``--budget paper``
 also a dated block per suite in ``benchmarks/RESULTS.md`` (date, machine, commit, budget,
 seeds, wall time per run) and ``benchmarks/results/paper_suite_<suite>.json`` (``--no-write``
-keeps them out; ``--write`` puts a quick run in). The paper's own number is shown beside ours
-wherever the paper gives one: its values come from a different simulator setting (its ATTs of
-about 60 s are not CityFlow's published ATTs of these datasets, about 250-480 s), so the
-comparison is of direction and order, not of level.
+keeps them out; ``--write`` puts a quick run in, or a ``--methods`` run without
+``--combine-with``, whose tables hold only its methods and so stay in ``--out`` by default).
+The paper's own number is shown beside ours wherever the paper gives one: its values come from
+a different simulator setting (its ATTs of about 60 s are not CityFlow's published ATTs of
+these datasets, about 250-480 s), so the comparison is of direction and order, not of level.
 
 ``--budget quick`` maps every dataset to the synthetic grids (``grid_3x4``; ``grid_4x4`` for
 scale and as the transfer target) with 5-minute episodes, 2 iterations and a tiny scorer: the
@@ -2143,6 +2144,29 @@ def _stored_runs(
     return found
 
 
+def writes_results(
+    budget: str,
+    write: bool | None,
+    methods: tuple[str, ...] | None,
+    combine_with: str | Path | None,
+) -> tuple[bool, str | None]:
+    """Whether a run writes ``benchmarks/results``, ``RESULTS.md`` and the README tables, and
+    why not where a paper run does not: ``write`` (``--write``/``--no-write``) decides where
+    given; else a paper run writes, except with ``methods`` and no ``combine_with``, whose
+    tables hold only those methods and would stand in the place of a whole stored table."""
+    if write is not None:
+        return write, None
+    if budget != "paper":
+        return False, None
+    if methods and combine_with is None:
+        return False, (
+            "--methods without --combine-with: the tables hold those methods only and go to "
+            "{out} alone, not to benchmarks/ or the README (add --write to put them there, or "
+            "--combine-with benchmarks/results to add them to the stored run)"
+        )
+    return True, None
+
+
 def run_suites(
     suites: list[str],
     *,
@@ -2185,7 +2209,9 @@ def run_suites(
         methods=methods,
         from_cache=from_cache,
     )
-    write = budget == "paper" if write is None else write
+    write, why = writes_results(budget, write, methods, combine_with)
+    if why:
+        log(why.format(out=runner.out))
     out = runner.out
     seeds = tuple(seeds) if seeds else runner.budget.seeds
     stored, reproduced = {}, {}
@@ -2739,8 +2765,18 @@ def main(argv: list[str] | None = None) -> int:
     parser.add_argument("--seeds", nargs="+", type=int, help="training seeds (default: budget's)")
     parser.add_argument("--out", default="outputs/paper_suite", help="cache and tables folder")
     write = parser.add_mutually_exclusive_group()
-    write.add_argument("--write", action="store_true", help="RESULTS.md block even when quick")
-    write.add_argument("--no-write", action="store_true", help="no RESULTS.md block")
+    write.add_argument(
+        "--write",
+        action="store_true",
+        help="write benchmarks/results, RESULTS.md and the README table even when quick or "
+        "when --methods picks part of a suite without --combine-with",
+    )
+    write.add_argument(
+        "--no-write",
+        action="store_true",
+        help="tables to --out only (default at --budget quick, and with --methods but no "
+        "--combine-with)",
+    )
     parser.add_argument("--progress", action="store_true", help="progress bars of each training")
     parser.add_argument(
         "--main-scenarios",

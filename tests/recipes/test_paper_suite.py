@@ -609,6 +609,22 @@ def test_bad_methods_and_from_cache_are_named(tmp_path):
     assert not (tmp_path / "cache").exists() or not any((tmp_path / "cache").iterdir())
 
 
+def test_a_methods_run_without_a_stored_run_keeps_its_tables_to_out():
+    """A paper run writes benchmarks/ and the README by default, but a --methods run without
+    --combine-with holds part of each table and must not take the place of the whole one;
+    --write and --no-write still decide where given."""
+    writes = paper_suite.writes_results
+    assert writes("paper", None, None, None) == (True, None)
+    assert writes("quick", None, None, None) == (False, None)
+    assert writes("quick", None, ("MAPPO c2t",), None) == (False, None)
+    assert writes("paper", None, ("MAPPO c2t",), "benchmarks/results") == (True, None)
+    write, why = writes("paper", None, ("Fusion (50/50)",), None)
+    assert not write and "--methods without --combine-with" in why and "--write" in why
+    assert writes("paper", True, ("MAPPO c2t",), None) == (True, None)
+    assert writes("paper", False, None, None) == (False, None)
+    assert writes("quick", True, None, None) == (True, None)
+
+
 def test_ablation_seeds_combine(quick, tmp_path):
     """The ablation's stored seeds add to this run's as the main suite's do: seed 1 rerun
     beside a stored run of seeds 0 and 1 gives its table, each arm checked at both seeds."""
