@@ -2280,14 +2280,14 @@ def run_suites(
                 f"{f' and {n_free} controller run' if n_free else ''}"
                 f"{'s' if n_free > 1 else ''} came out identical here"
             )
-            if combined.get("rows_replaced"):
+            if combined.get("rows_replaced"):  # quoted: a row's label may hold a comma
                 stored_note += (
-                    f"; its {', '.join(combined['rows_replaced'])} rows replaced by this run's "
+                    f"; its rows {_quoted(combined['rows_replaced'])} replaced by this run's "
                     "(--replace-stored)"
                 )
             if combined.get("rows_not_replaced"):
                 stored_note += (
-                    f"; its {', '.join(combined['rows_not_replaced'])} rows kept as stored (this "
+                    f"; its rows {_quoted(combined['rows_not_replaced'])} kept as stored (this "
                     "run made none of them)"
                 )
         timing = _table(
@@ -2320,6 +2320,12 @@ def run_suites(
                 update_readme(result, caption, key=key)
         results[name] = result
     return results
+
+
+def _quoted(labels: list[str]) -> str:
+    """Row labels for a caption, each quoted: ``"NY MAPPO c2t", "NY MAPPO c2t, zero-shot ..."``
+    reads as two rows, not three."""
+    return ", ".join(f'"{x}"' for x in labels)
 
 
 def _wall_cell(run: RunLog) -> str:

@@ -465,7 +465,7 @@ def test_replace_stored_puts_this_runs_rows_in_place_of_the_stored_ones(stored, 
     saved = json.loads((out / "main.json").read_text())["combined_with"]
     assert saved["rows_replaced"] == ["grid_3x4 MAPPO c2t"] and saved["rows_added"] == []
     assert saved["runs_checked"] == {"seed-free": len(paper_suite.CONTROLLERS), "trained": 2}
-    assert "MAPPO c2t rows replaced by this run's" in (out / "main.md").read_text()
+    assert 'its rows "grid_3x4 MAPPO c2t" replaced by this run\'s' in (out / "main.md").read_text()
     _tamper(results, "main", "MAPPO ext", 1, "att", 1.01)  # the other rows are still checked
     with pytest.raises(paper_suite.SuiteError, match=re.escape("MAPPO ext seed 1: att")):
         paper_suite.run_suites(["main"], replace_stored=("MAPPO c2t",), **kw)
@@ -491,7 +491,7 @@ def test_replace_stored_puts_this_runs_rows_in_place_of_the_stored_ones(stored, 
     before = next(r for r in first["main"].rows if r["method"] == "MAPPO c2t")
     assert c2t["runs"][0]["att"] == 1.01 * before["runs"][0]["att"]
     assert c2t["runs"][1] == before["runs"][1]
-    assert "MAPPO c2t rows kept as stored" in (out / "main.md").read_text()
+    assert 'its rows "grid_3x4 MAPPO c2t" kept as stored' in (out / "main.md").read_text()
 
 
 def test_a_stored_run_that_cannot_combine_is_refused_before_anything_runs(stored, tmp_path):
