@@ -183,14 +183,16 @@ CAPTION_ARMS = {
     "Shuffled / No-units": {"variant": "fusion", "caption_variant": "shuffled_no_units"},
     "C2T (full)": None,
 }
-#: The transfer suite's arms, in its table's order (their rewards: :func:`_transfer_arms`).
-TRANSFER_ARMS = (
-    "ext-only",
-    "C2T zero-shot",
-    "C2T target scorer",
-    "C2T (1% prefs)",
-    "Fusion (50/50)",
-)
+#: The transfer suite's arms, in its table's order: label -> its reward overrides, from the
+#: runner and the source and target scorers (:func:`_transfer_arms` calls the wanted ones).
+TRANSFER_REWARDS = {
+    "ext-only": lambda r, src, tgt: ["reward=ext"],
+    "C2T zero-shot": lambda r, src, tgt: _c2t(src),
+    "C2T target scorer": lambda r, src, tgt: _c2t(tgt),
+    "C2T (1% prefs)": lambda r, src, tgt: _fine_tuned(r, src, tgt),
+    "Fusion (50/50)": lambda r, src, tgt: _fusion(src, tgt),
+}
+TRANSFER_ARMS = tuple(TRANSFER_REWARDS)
 #: What ``--methods`` picks from in each suite that takes it: its trained rows' labels.
 METHODS_OF = {
     "main": MAIN_METHODS,
@@ -952,15 +954,9 @@ def _transfer_arms(r: Runner) -> tuple[Any, dict[str, list[str]]]:
     source, target = r.scenarios.transfer
     src = r.scorer(source)
     tgt = r.scorer(target)
-    make = {
-        "ext-only": lambda: ["reward=ext"],
-        "C2T zero-shot": lambda: _c2t(src),
-        "C2T target scorer": lambda: _c2t(tgt),
-        "C2T (1% prefs)": lambda: _fine_tuned(r, src, tgt),
-        "Fusion (50/50)": lambda: _fusion(src, tgt),
-    }
     # the arms :meth:`Runner.wants` (the fine-tune computed only for its own)
-    return tgt, {label: arm() for label, arm in make.items() if r.wants(label)}
+    wanted = {label: arm for label, arm in TRANSFER_REWARDS.items() if r.wants(label)}
+    return tgt, {label: arm(r, src, tgt) for label, arm in wanted.items()}
 
 
 def trainings_transfer(
@@ -2322,6 +2318,11 @@ def run_suites(
     return results
 
 
+def _labels(labels) -> str:
+    """Labels for ``--help``, each quoted as on the command line: ``'MAPPO ext', 'no mask'``."""
+    return ", ".join(repr(m) for m in labels)
+
+
 def _quoted(labels: list[str]) -> str:
     """Row labels for a caption, each quoted: ``"NY MAPPO c2t", "NY MAPPO c2t, zero-shot ..."``
     reads as two rows, not three."""
@@ -2827,15 +2828,15 @@ def main(argv: list[str] | None = None) -> int:
         "--methods",
         nargs="+",
         metavar="METHOD",
-        help="train only these methods of the main and scale suites (quote the labels: "
-        f"{', '.join(repr(m) for m in dict.fromkeys((*MAIN_METHODS, *SCALE_METHODS)))}), "
-        f"these arms of the ablation ({', '.join(repr(m) for m in ABLATIONS)}, 'MAPPO ext'), "
-        # argparse %-formats the help: the "1%" of an arm's label doubled
-        f"of the transfer ({', '.join(repr(m).replace('%', '%%') for m in TRANSFER_ARMS)}) and "
-        "of the captions "
-        f"({', '.join(repr(m) for m in CAPTION_ARMS)}); a table then has the rows picked; "
-        "the controllers always run; with --combine-with the stored rows of the other methods "
-        "stay",
+        help=(
+            "train only these methods of the main and scale suites (quote the labels: "
+            f"{_labels(dict.fromkeys((*MAIN_METHODS, *SCALE_METHODS)))}), "
+            f"these arms of the ablation ({_labels(ABLATIONS)}, 'MAPPO ext'), "
+            f"of the transfer ({_labels(TRANSFER_ARMS)}) and of the captions "
+            f"({_labels(CAPTION_ARMS)}); a table then has the rows picked; "
+            "the controllers always run; with --combine-with the stored rows of the other "
+            "methods stay"
+        ).replace("%", "%%"),  # argparse %-formats a help: a label's "1%" stays literal
     )
     parser.add_argument(
         "--from-cache",
